@@ -1,0 +1,1 @@
+"""gmsh box meshes refined in a band around the initial membrane."""

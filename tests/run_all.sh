@@ -1,0 +1,7 @@
+#!/usr/bin/env bash
+# The test command: the serial suite (not slow), then the MPI subset on 2 ranks.
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+python -m pytest -q -m "not slow" "$@"
+echo "[tests] MPI subset on 2 ranks"
+mpirun -n 2 --oversubscribe python -m pytest -q -m "mpi and not slow" -p no:cacheprovider "$@"
