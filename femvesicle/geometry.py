@@ -1,0 +1,85 @@
+"""Vesicle geometry: signed distance to the initial membrane (negative inside).
+
+Circle/sphere: exact.  Ellipse/ellipsoid: exact distance to the closest point,
+found per point from the Lagrange condition p_i = a_i² y_i / (a_i² + t) with
+Σ (a_i y_i / (a_i² + t))² = 1, solved for the root t > −min a_i² by
+safeguarded Newton (vectorized over points).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def rotation(dim: int, angle_deg: float) -> np.ndarray:
+    """Rotation by angle_deg in the shear plane: x toward y (2D) or x toward z (3D)."""
+    th = math.radians(angle_deg)
+    R = np.eye(dim)
+    j = 1 if dim == 2 else 2
+    R[0, 0] = R[j, j] = math.cos(th)
+    R[0, j], R[j, 0] = -math.sin(th), math.sin(th)
+    return R
+
+
+def semi_axes(vesicle, dim: int) -> np.ndarray:
+    if vesicle.shape in ("circle", "sphere"):
+        return np.full(dim, vesicle.radius)
+    return np.asarray(vesicle.axes[:dim], dtype=float)
+
+
+def body_coordinates(x: np.ndarray, vesicle, dim: int) -> np.ndarray:
+    """Points (dim, N) in the vesicle's body frame: centred, long axis d1 along the first coordinate."""
+    y = x[:dim] - np.asarray(vesicle.center[:dim], dtype=float)[:, None]
+    return rotation(dim, vesicle.angle_deg).T @ y
+
+
+def ellipsoid_distance(y: np.ndarray, a: np.ndarray, iters: int = 80) -> np.ndarray:
+    """Signed distance of body-frame points y (dim, N) to the ellipsoid with semi-axes a."""
+    a = np.asarray(a, dtype=float)[:, None]
+    if np.allclose(a, a[0]):
+        return np.linalg.norm(y, axis=0) - a[0, 0]
+    a2 = a**2
+    lo = -a2.min() * (1 - 1e-12) * np.ones(y.shape[1])
+    rho = np.sqrt(((y / a) ** 2).sum(axis=0))
+    hi = np.maximum(np.linalg.norm(y, axis=0) * a.max(), 1e-14)  # F(hi) <= 0
+    t = np.where(rho >= 1, 0.0, lo * 0.5)
+
+    def F(t):
+        return ((a * y / (a2 + t)) ** 2).sum(axis=0) - 1
+
+    for _ in range(iters):
+        Ft = F(t)
+        lo = np.where(Ft > 0, t, lo)
+        hi = np.where(Ft <= 0, t, hi)
+        dF = (-2 * (a * y) ** 2 / (a2 + t) ** 3).sum(axis=0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tn = t - Ft / dF
+        bad = ~np.isfinite(tn) | (tn <= lo) | (tn >= hi)
+        t = np.where(bad, 0.5 * (lo + hi), tn)
+    p = a2 * y / (a2 + t)
+    # Points on a symmetry plane deep inside may miss the root: project p onto the surface.
+    r = np.sqrt(((p / a) ** 2).sum(axis=0))
+    p = p / np.where(r > 0, r, 1.0)
+    d = np.linalg.norm(y - p, axis=0)
+    return np.where(rho < 1, -d, d)
+
+
+def signed_distance(x: np.ndarray, vesicle, dim: int) -> np.ndarray:
+    """Signed distance (negative inside) of points x (3, N) or (dim, N) to the initial membrane."""
+    return ellipsoid_distance(body_coordinates(x, vesicle, dim), semi_axes(vesicle, dim))
+
+
+def gmsh_distance_expr(vesicle, dim: int) -> str:
+    """|distance| to the membrane as a gmsh MathEval expression (first-order estimate
+    |ρ − 1| ρ / |∇ρ²|/2, exact for a sphere, accurate near the surface of an ellipsoid)."""
+    R = rotation(dim, vesicle.angle_deg)
+    a = semi_axes(vesicle, dim)
+    names = ("x", "y", "z")[:dim]
+    ctr = vesicle.center
+    shifted = [f"({n}-({ctr[k]!r}))" for k, n in enumerate(names)]
+    # body coordinate j = sum_k R[k, j] * shifted_k
+    body = ["(" + "+".join(f"({R[k, j]!r})*{shifted[k]}" for k in range(dim)) + ")" for j in range(dim)]
+    rho = "Sqrt(" + "+".join(f"({body[j]}/{a[j]!r})^2" for j in range(dim)) + ")"
+    grad = "Sqrt(" + "+".join(f"({body[j]}/{a[j]**2!r})^2" for j in range(dim)) + ")"
+    return f"Abs({rho}-1)*{rho}/Max({grad},1e-12)"
