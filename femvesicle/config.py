@@ -249,15 +249,15 @@ def validate(cfg: Config) -> None:
     m, v, c, p, i, t, o = (cfg.mesh, cfg.vesicle, cfg.composition, cfg.physics,
                            cfg.interface, cfg.time, cfg.output)
     dim = m.dim
+    _check(i.eps_phi > 0, f"interface.eps_phi = {i.eps_phi} must be > 0")
+    _check(i.eps_c > 0, f"interface.eps_c = {i.eps_c} must be > 0")
+    _check(0 < i.delta_zeta < 1, f"interface.delta_zeta = {i.delta_zeta} must be in (0, 1)")
     _check(len(m.half_lengths) == dim, f"mesh.half_lengths has {len(m.half_lengths)} entries; mesh.dim = {dim} needs {dim}")
     for k, L in enumerate(m.half_lengths):
         _check(L > 0, f"mesh.half_lengths[{k}] = {L} must be > 0")
     _check(m.h_membrane > 0, f"mesh.h_membrane = {m.h_membrane} must be > 0")
     _check(m.h_bulk >= m.h_membrane, f"mesh.h_bulk = {m.h_bulk} must be >= mesh.h_membrane = {m.h_membrane}")
     _check(m.band_width > 0, f"mesh.band_width = {m.band_width} must be > 0")
-    _check(i.eps_phi > 0, f"interface.eps_phi = {i.eps_phi} must be > 0")
-    _check(i.eps_c > 0, f"interface.eps_c = {i.eps_c} must be > 0")
-    _check(0 < i.delta_zeta < 1, f"interface.delta_zeta = {i.delta_zeta} must be in (0, 1)")
     _check(m.h_membrane <= 2 * i.eps_phi,
            f"mesh.h_membrane = {m.h_membrane} must be <= 2 * interface.eps_phi = {2 * i.eps_phi} to resolve the membrane")
 

@@ -58,7 +58,21 @@ def ellipsoid_distance(y: np.ndarray, a: np.ndarray, iters: int = 80) -> np.ndar
         bad = ~np.isfinite(tn) | (tn <= lo) | (tn >= hi)
         t = np.where(bad, 0.5 * (lo + hi), tn)
     p = a2 * y / (a2 + t)
-    # Points on a symmetry plane deep inside may miss the root: project p onto the surface.
+    # No root above −min a² (F(lo) <= 0): y lies (nearly) on the plane of the smallest
+    # axes and the closest point has t = −min a² (Eberly's degenerate case).
+    amin2 = a2.min()
+    deg = (F(-amin2 * (1 - 1e-12)) <= 0) & (rho < 1)
+    if deg.any():
+        yd = y[:, deg]
+        small = np.isclose(a2[:, 0], amin2)
+        pd = np.zeros_like(yd)
+        pd[~small] = a2[~small] * yd[~small] / (a2[~small] - amin2)
+        r2 = np.maximum(amin2 * (1 - ((pd[~small] / a[~small]) ** 2).sum(axis=0)), 0.0)
+        ys = yd[small]
+        n = np.linalg.norm(ys, axis=0)
+        dirs = np.where(n > 1e-14, ys / np.where(n > 0, n, 1), np.eye(small.sum())[:, :1])
+        pd[small] = np.sqrt(r2) * dirs
+        p[:, deg] = pd
     r = np.sqrt(((p / a) ** 2).sum(axis=0))
     p = p / np.where(r > 0, r, 1.0)
     d = np.linalg.norm(y - p, axis=0)

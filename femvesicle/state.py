@@ -71,22 +71,29 @@ def integrate(comm, integrand) -> float:
     return comm.allreduce(local, op=MPI.SUM)
 
 
-def project(expr, V, out: fem.Function | None = None, petsc_options: dict | None = None) -> fem.Function:
-    """L² projection of a UFL expression onto V (CG + Jacobi on the mass matrix)."""
+def project(expr, V, out: fem.Function | None = None) -> fem.Function:
+    """L² projection of a UFL expression onto V: ∫ out·v = ∫ expr·v."""
+    return solve_mass(ufl.inner(expr, ufl.TestFunction(V)), V, out)
+
+
+def solve_mass(rhs, V, out: fem.Function | None = None, what: str = "L2 projection") -> fem.Function:
+    """Solve ∫ out·v dx = ∫ rhs dx for out in V, rhs a UFL integrand linear in
+    ufl.TestFunction(V) (CG + Jacobi on the mass matrix, options prefix ``project_``)."""
     from femvesicle.solvers import make_ksp, solve
 
     u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
     dx = ufl.dx(domain=V.mesh)
     A = fem.petsc.assemble_matrix(fem.form(ufl.inner(u, v) * dx))
     A.assemble()
-    b = fem.petsc.assemble_vector(fem.form(ufl.inner(expr, v) * dx))
+    b = fem.petsc.assemble_vector(fem.form(rhs * dx))
     b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
     out = out if out is not None else fem.Function(V)
-    ksp = make_ksp(V.mesh.comm, "project_", petsc_options or
-                   {"ksp_type": "cg", "pc_type": "jacobi", "ksp_rtol": 1e-12, "ksp_atol": 1e-14})
+    ksp = make_ksp(V.mesh.comm, "project_", {"ksp_type": "cg", "pc_type": "jacobi",
+                                             "ksp_rtol": 1e-12, "ksp_atol": 1e-14})
     ksp.setOperators(A)
-    solve(ksp, b, out.vector, "L2 projection")
+    try:
+        solve(ksp, b, out.vector, what)
+    finally:
+        ksp.destroy(); A.destroy(); b.destroy()
     out.x.scatter_forward()
-    ksp.destroy(); A.destroy(); b.destroy()
     return out
-

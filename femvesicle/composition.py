@@ -1,0 +1,277 @@
+"""Step 2, the composition: one linear solve for (c, ω_c)ⁿ⁺¹ per time step.
+
+The weak form and its regularization are in :mod:`femvesicle.forms.composition`.
+:class:`CompositionStep` owns the compiled forms, the matrix (reassembled into
+the same Mat every step) and a KSP with options prefix ``composition_``:
+
+- ``cfg.solver.composition = "direct"`` (default): MUMPS LU every step
+  (``solvers.DIRECT``); the matrix changes every step through f''(cⁿ), m(cⁿ)
+  and ζ(φⁿ⁺¹).
+- ``"iterative"``: GMRES preconditioned by a MUMPS LU of an *earlier* step's
+  matrix (lagged factorization).  The matrix changes slowly from step to step,
+  so one factorization serves many steps; it is redone when GMRES needs more
+  than ``refactor_its`` iterations or fails.  Scales in time per step, not in
+  memory; for large 3D runs ``-composition_pc_type fieldsplit`` is wired up
+  (the c and ω_c index sets are set), e.g.
+  ``-composition_pc_fieldsplit_type schur -composition_pc_fieldsplit_schur_fact_type full``.
+
+Any ``-composition_...`` PETSc option overrides these defaults.
+
+A step never writes NaN into the state: it solves into a work function and
+copies c, ω_c into ``state.c``, ``state.omega_c`` only after ``solvers.solve``
+accepted the converged reason and the norm.
+
+Inputs read from the state at ``advance``: φⁿ⁺¹ = ``state.phi`` (after Step 1,
+or the fixed φ), ωⁿ⁺¹ = ``state.omega``, uⁿ = ``state.u``, cⁿ = ``state.c``.
+φⁿ is the step's own copy of ``state.phi`` taken at the end of the previous
+``advance`` (or at construction).
+
+:func:`run_fixed_membrane` runs the step alone on a fixed membrane (section 3.1).
+"""
+from __future__ import annotations
+
+import logging
+from typing import Callable
+
+import numpy as np
+import ufl
+from dolfinx import fem
+from mpi4py import MPI
+from petsc4py import PETSc
+
+import dolfinx.fem.petsc  # noqa: F401  (fem.petsc)
+from femvesicle.forms import energy as E
+from femvesicle.forms.composition import composition_forms
+from femvesicle.solvers import DIRECT, SolverError, make_ksp, solve
+
+log = logging.getLogger("femvesicle")
+
+#: cfg.solver.composition = "iterative": GMRES + lagged MUMPS LU (see module docstring).
+ITERATIVE = {
+    "ksp_type": "gmres",
+    "ksp_gmres_restart": 60,
+    "ksp_max_it": 60,
+    "ksp_rtol": 1e-11,
+    "ksp_atol": 1e-15,
+    "pc_type": "lu",
+    "pc_factor_mat_solver_type": "mumps",
+    "mat_mumps_icntl_14": 200,
+    "mat_mumps_icntl_24": 1,
+}
+
+PREFIX = "composition_"
+
+#: Keys this module inserted into the PETSc options database as defaults.  The
+#: database outlives a KSP: without removing them, a later CompositionStep with
+#: another solver choice would take the previous step's defaults for user options.
+_inserted_defaults: set[str] = set()
+
+
+def _make_ksp(comm, defaults: dict, A) -> PETSc.KSP:
+    """solvers.make_ksp with prefix ``composition_``, after removing our own earlier defaults."""
+    opts = PETSc.Options()
+    for key in _inserted_defaults:
+        opts.delValue(PREFIX + key)
+    _inserted_defaults.clear()
+    _inserted_defaults.update(k for k in defaults if not opts.hasName(PREFIX + k))
+    return make_ksp(comm, PREFIX, defaults, A)
+
+
+def mixed_space(mesh) -> fem.FunctionSpace:
+    """P1 × P1 for (c, ω_c)."""
+    P1 = ufl.FiniteElement("Lagrange", mesh.ufl_cell(), 1)
+    return fem.FunctionSpace(mesh, ufl.MixedElement([P1, P1]))
+
+
+def _sub_map(V: fem.FunctionSpace, W: fem.FunctionSpace, i: int) -> np.ndarray:
+    """Index array m with W-function.x.array[m] = the P1 values of sub-space i in V's local dof order."""
+    nV = V.dofmap.index_map.size_local + V.dofmap.index_map.num_ghosts
+    cV = V.dofmap.list.array
+    cW = W.sub(i).dofmap.list.array
+    assert cV.size == cW.size
+    m = np.full(nV, -1, dtype=np.int64)
+    m[cV] = cW
+    assert (m >= 0).all(), "P1 sub-space and V do not cover the same dofs"
+    return m
+
+
+class CompositionStep:
+    """Step 2 of the split-step scheme (MODEL.md), forms compiled once.
+
+        (ζⁿ⁺¹cⁿ⁺¹ − ζⁿcⁿ)/Δt + ∇·(ζⁿcⁿuⁿ) = (1/Pe_Γ)∇·(ζⁿ⁺¹ m(cⁿ)∇ω_cⁿ⁺¹)
+        ζⁿ⁺¹ω_cⁿ⁺¹ = (1/Ca)(1/(2ε_φ))κ'(ωⁿ⁺¹)² + Cs σ'ζⁿ⁺¹
+                     + Cn η_c[ζⁿ⁺¹(f'(cⁿ) + f''(cⁿ)(cⁿ⁺¹ − cⁿ))/ε_c − ε_c∇·(ζⁿ⁺¹∇cⁿ⁺¹)]
+
+    with ζ + δ where ζ multiplies the unknowns off the membrane (forms/composition.py);
+    ∫ζ_φ c is conserved exactly.
+    """
+
+    W: fem.FunctionSpace  # P1 × P1 (c, ω_c)
+    phi_n: fem.Function  # φⁿ: state.phi at the end of the previous step
+    dt: fem.Constant  # Δt of the current step
+    delta: fem.Constant  # ζ regularization interface.delta_zeta
+
+    def __init__(self, state, cfg, refactor_its: int = 20):
+        self.state, self.cfg = state, cfg
+        mesh, comm = state.mesh, state.comm
+        i = cfg.interface
+        self.W = mixed_space(mesh)
+        self.phi_n = fem.Function(state.V, name="phi_n")
+        self.phi_n.x.array[:] = state.phi.x.array
+        self.dt = fem.Constant(mesh, PETSc.ScalarType(cfg.time.dt))
+        self.delta = fem.Constant(mesh, PETSc.ScalarType(i.delta_zeta))
+        a, L = composition_forms(self.W, state.c, state.phi, self.phi_n, state.omega, state.u,
+                                 cfg.physics, i.eps_phi, i.eps_c, self.dt, self.delta)
+        self.a, self.L = fem.form(a), fem.form(L)
+        self.A = fem.petsc.create_matrix(self.a)
+        self.b = fem.petsc.create_vector(self.L)
+        self.w = fem.Function(self.W)  # work function: the solve writes here, never into the state
+        self._map_c = _sub_map(state.V, self.W, 0)
+        self._map_w = _sub_map(state.V, self.W, 1)
+
+        self.iterative = cfg.solver.composition == "iterative"
+        self.ksp = _make_ksp(comm, ITERATIVE if self.iterative else DIRECT, self.A)
+        self._set_fieldsplit_is()
+        self.refactor_its = refactor_its
+        self._factored = False
+        self.iterations = 0  # KSP iterations of the last solve
+        self.factorizations = 0  # LU factorizations so far (iterative mode)
+        # ∫ζ_φ c with the current φ, c: the conserved quantity.
+        self._mass = fem.form(E.zeta(state.phi, i.eps_phi) * state.c * ufl.dx)
+
+    # ------------------------------------------------------------ set-up helpers
+    def _set_fieldsplit_is(self) -> None:
+        pc = self.ksp.getPC()
+        if pc.getType() != PETSc.PC.Type.FIELDSPLIT:
+            return
+        imap = self.W.dofmap.index_map
+        n_own, start = imap.size_local, imap.local_range[0]
+        iss = []
+        for k, name in enumerate(("c", "omega_c")):
+            dofs = np.asarray(self.W.sub(k).collapse()[1], dtype=np.int64)
+            dofs = dofs[dofs < n_own] + start
+            iss.append((name, PETSc.IS().createGeneral(dofs.astype(PETSc.IntType), comm=self.state.comm)))
+        pc.setFieldSplitIS(*iss)
+
+    def mass(self) -> float:
+        """∫ ζ_φ(φ) c over Ω for the state's current φ and c (summed over ranks)."""
+        return self.state.comm.allreduce(fem.assemble_scalar(self._mass), op=MPI.SUM)
+
+    # ------------------------------------------------------------ the step
+    def assemble(self, dt: float) -> None:
+        """Assemble A and b for a step of length dt into the existing Mat and Vec."""
+        self.dt.value = dt
+        self.A.zeroEntries()
+        fem.petsc.assemble_matrix(self.A, self.a)
+        self.A.assemble()
+        with self.b.localForm() as loc:
+            loc.set(0.0)
+        fem.petsc.assemble_vector(self.b, self.L)
+        self.b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+
+    def _solve(self) -> int:
+        x = self.w.vector
+        if not self.iterative:
+            return solve(self.ksp, self.b, x, "composition step")
+        # Lagged LU: reuse the last factorization; refactor when it no longer serves.
+        self.ksp.setInitialGuessNonzero(True)
+        self.w.x.array[self._map_c] = self.state.c.x.array
+        self.w.x.array[self._map_w] = self.state.omega_c.x.array
+        if self._factored:
+            self.ksp.getPC().setReusePreconditioner(True)
+            try:
+                its = solve(self.ksp, self.b, x, "composition step")
+                if its <= self.refactor_its:
+                    return its
+            except SolverError:
+                self.w.x.array[self._map_c] = self.state.c.x.array
+                self.w.x.array[self._map_w] = self.state.omega_c.x.array
+        self.ksp.getPC().setReusePreconditioner(False)
+        self.factorizations += 1
+        its = solve(self.ksp, self.b, x, "composition step")
+        self._factored = True
+        return its
+
+    def advance(self, dt: float) -> int:
+        """One step of length dt: writes state.c = cⁿ⁺¹, state.omega_c = ω_cⁿ⁺¹ and
+        takes φⁿ⁺¹ as the next step's φⁿ.  Returns the KSP iteration count.
+        Raises SolverError (state unchanged) when the solve fails."""
+        self.assemble(dt)
+        its = self._solve()
+        self.w.x.scatter_forward()
+        arr = self.w.x.array
+        if not np.isfinite(arr).all():  # solve() checks the global norm; this is the local guard
+            raise SolverError("composition step: non-finite values in the solution")
+        self.state.c.x.array[:] = arr[self._map_c]
+        self.state.omega_c.x.array[:] = arr[self._map_w]
+        self.phi_n.x.array[:] = self.state.phi.x.array
+        self.iterations = its
+        return its
+
+    def destroy(self) -> None:
+        self.ksp.destroy()
+        self.A.destroy()
+        self.b.destroy()
+
+
+# ---------------------------------------------------------------- fixed membrane (section 3.1)
+def project_omega(state, cfg) -> None:
+    """state.omega = L² projection of η(f'(φ)/ε_φ − ε_φΔφ), Δφ integrated by parts
+    (forms.energy.omega_rhs)."""
+    from femvesicle.solvers import make_ksp as _make_ksp
+
+    V = state.V
+    u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
+    M = fem.petsc.assemble_matrix(fem.form(u * v * ufl.dx))
+    M.assemble()
+    b = fem.petsc.assemble_vector(fem.form(E.omega_rhs(state.phi, v, cfg.interface.eps_phi) * ufl.dx))
+    b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+    ksp = _make_ksp(state.comm, "project_", {"ksp_type": "cg", "pc_type": "jacobi",
+                                             "ksp_rtol": 1e-12, "ksp_atol": 1e-14}, M)
+    try:
+        solve(ksp, b, state.omega.vector, "projection of omega")
+    finally:
+        ksp.destroy(); M.destroy(); b.destroy()
+    state.omega.x.scatter_forward()
+
+
+class FixedMembraneComposition:
+    """Stepper for ``physics.fix_membrane = true``: φ held, u ≡ 0, ω the projection
+    of the fixed φ; ``advance(dt)`` is one composition step."""
+
+    def __init__(self, state, cfg):
+        state.u.x.array[:] = 0.0
+        project_omega(state, cfg)
+        self.state = state
+        self.composition = CompositionStep(state, cfg)
+
+    def advance(self, dt: float) -> int:
+        return self.composition.advance(dt)
+
+
+def run_fixed_membrane(state, cfg, n_steps: int, dt: float | Callable[[int], float] | None = None,
+                       callback: Callable[[object, "CompositionStep"], object] | None = None,
+                       every: int = 1) -> FixedMembraneComposition:
+    """Run ``n_steps`` composition steps on the fixed membrane of ``state``.
+
+    dt: a number, a function k ↦ Δt of step k = 1, 2, ... (e.g. a growing step),
+    or None for cfg.time.dt.  Advances state.t and state.step.  callback(state,
+    step) runs after every ``every`` steps (and after the last one); if it returns
+    False the run stops early.  Returns the stepper (its ``.composition`` has the
+    KSP, ``mass()``).
+    """
+    stepper = FixedMembraneComposition(state, cfg)
+    dt_of = dt if callable(dt) else (lambda k, d=(cfg.time.dt if dt is None else dt): d)
+    for k in range(1, n_steps + 1):
+        h = float(dt_of(k))
+        stepper.advance(h)
+        state.t += h
+        state.step += 1
+        if callback is not None and (k % every == 0 or k == n_steps):
+            if callback(state, stepper.composition) is False:
+                break
+    return stepper
+
+
+__all__ = ["CompositionStep", "FixedMembraneComposition", "run_fixed_membrane", "project_omega",
+           "mixed_space", "ITERATIVE", "PREFIX"]

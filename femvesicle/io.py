@@ -1,0 +1,135 @@
+"""Run folder: resolved config, fields.xdmf (P1, ParaView), diagnostics.csv, run.log.
+
+The folder is checked (writable, not holding an earlier run unless overwrite)
+on rank 0 before anything is written, and the verdict is broadcast so all ranks
+fail together.  Rows are flushed as they are written, so a run that stops early
+keeps everything it wrote.  Fields are written only when finite.
+"""
+from __future__ import annotations
+
+import csv
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+from dolfinx import fem, io
+
+from femvesicle.diagnostics import COLUMNS
+
+LOGGER_NAME = "femvesicle"
+logger = logging.getLogger(LOGGER_NAME)
+
+RUN_FILES = ("config.toml", "diagnostics.csv", "fields.xdmf", "fields.h5", "run.log")
+
+
+class OutputError(RuntimeError):
+    """The output folder cannot be used."""
+
+
+def setup_logging(comm, quiet: bool = False, logfile: Path | None = None) -> logging.Logger:
+    """One named logger, emitting on rank 0 only (other ranks: errors only)."""
+    logger.handlers.clear()
+    logger.propagate = False
+    if comm.rank != 0:
+        logger.setLevel(logging.ERROR)
+        logger.addHandler(logging.NullHandler())
+        return logger
+    logger.setLevel(logging.INFO)
+    h = logging.StreamHandler()
+    h.setLevel(logging.WARNING if quiet else logging.INFO)
+    h.setFormatter(logging.Formatter("[femvesicle] %(levelname)s %(message)s" if quiet
+                                     else "[femvesicle] %(message)s"))
+    logger.addHandler(h)
+    if logfile is not None:
+        fh = logging.FileHandler(logfile, mode="a")
+        fh.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+        logger.addHandler(fh)
+    return logger
+
+
+def check_output_dir(comm, out: Path, overwrite: bool) -> None:
+    """Raise OutputError on every rank if ``out`` cannot hold this run. Writes nothing
+    except creating the (empty) folder and removing a probe file."""
+    msg = None
+    if comm.rank == 0:
+        try:
+            if out.exists() and not out.is_dir():
+                raise OutputError(f"output folder {out} exists and is not a folder")
+            old = [f for f in RUN_FILES if (out / f).exists()]
+            if old and not overwrite:
+                raise OutputError(f"output folder {out} already holds a run ({', '.join(old)}); "
+                                  f"choose another --out or pass --overwrite")
+            out.mkdir(parents=True, exist_ok=True)
+            probe = out / ".femvesicle-write-probe"
+            probe.write_text("")
+            probe.unlink()
+        except OutputError as e:
+            msg = str(e)
+        except OSError as e:
+            msg = f"output folder {out} is not writable: {e.strerror or e}"
+    msg = comm.bcast(msg, root=0)
+    if msg:
+        raise OutputError(msg)
+
+
+class RunWriter:
+    """Writes one run folder. Use as a context manager so files are closed on error."""
+
+    def __init__(self, comm, out: Path, cfg, mesh, overwrite: bool = False, xdmf: bool = True):
+        self.comm, self.out, self.cfg = comm, Path(out), cfg
+        if comm.rank == 0:
+            for f in RUN_FILES:
+                if overwrite and (self.out / f).exists():
+                    (self.out / f).unlink()
+            (self.out / "config.toml").write_text(cfg.to_toml())
+            self._csv_file = open(self.out / "diagnostics.csv", "w", newline="")
+            self._csv = csv.DictWriter(self._csv_file, fieldnames=COLUMNS)
+            self._csv.writeheader()
+            self._csv_file.flush()
+        comm.barrier()
+        self._xdmf = None
+        if xdmf:
+            self._xdmf = io.XDMFFile(comm, str(self.out / "fields.xdmf"), "w")
+            self._xdmf.write_mesh(mesh)
+            self._Vu1 = fem.VectorFunctionSpace(mesh, ("Lagrange", 1))
+            self._u1 = fem.Function(self._Vu1, name="u")
+
+    def write_row(self, row: dict) -> None:
+        if self.comm.rank == 0:
+            self._csv.writerow({k: row[k] for k in COLUMNS})
+            self._csv_file.flush()
+            os.fsync(self._csv_file.fileno())
+
+    def write_fields(self, state) -> None:
+        """Write the P1 fields (u interpolated P2 → P1: XDMF keeps only vertex values)."""
+        if self._xdmf is None:
+            return
+        if not state.all_finite():
+            raise FloatingPointError("refusing to write non-finite fields")
+        for f in state.scalar_fields().values():
+            self._xdmf.write_function(f, state.t)
+        self._u1.interpolate(state.u)
+        self._xdmf.write_function(self._u1, state.t)
+
+    def close(self) -> None:
+        if self._xdmf is not None:
+            self._xdmf.close()
+            self._xdmf = None
+        if self.comm.rank == 0 and getattr(self, "_csv_file", None):
+            self._csv_file.close()
+            self._csv_file = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+
+def read_csv(path: Path) -> dict[str, np.ndarray]:
+    """diagnostics.csv as columns of floats."""
+    with open(path) as fh:
+        rows = list(csv.DictReader(fh))
+    return {k: np.array([float(r[k]) for r in rows]) for k in (rows[0] if rows else COLUMNS)}

@@ -1,0 +1,295 @@
+"""Step 1, the membrane: one linear solve for (φ, ω, g)ⁿ⁺¹ per time step.
+
+The weak form is in :mod:`femvesicle.forms.membrane`; this module owns its
+compiled forms, matrix and KSP (options prefix ``membrane_``), and the free
+energy that the step must not increase without flow (:class:`MembraneEnergy`).
+:func:`relax` runs the step alone with u ≡ 0 (no-flow relaxation).
+"""
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+import ufl
+from dolfinx import fem
+from mpi4py import MPI
+from petsc4py import PETSc
+
+import dolfinx.fem.petsc  # noqa: F401  (fem.petsc)
+from femvesicle.forms import energy as E
+from femvesicle.forms.membrane import area_tension, b_expression, membrane_form, mixed_element
+from femvesicle.solvers import DIRECT, SolverError, make_ksp, solve
+
+log = logging.getLogger("femvesicle")
+
+#: cfg.solver.membrane = "iterative": GMRES preconditioned by a MUMPS LU of an
+#: earlier step's matrix. The matrix changes only through f''(φⁿ), m(φⁿ), κ(cⁿ)
+#: and bⁿ, i.e. slowly, so one factorization serves many steps; it is redone
+#: when GMRES needs more than ``refactor_its`` iterations (or fails).
+ITERATIVE = {
+    "ksp_type": "gmres",
+    "ksp_gmres_restart": 60,
+    "ksp_max_it": 60,
+    "ksp_rtol": 1e-10,
+    "ksp_atol": 1e-14,
+    "pc_type": "lu",
+    "pc_factor_mat_solver_type": "mumps",
+    "mat_mumps_icntl_14": 200,
+    "mat_mumps_icntl_24": 1,
+}
+
+#: Largest Δt / Δt_area (see ``area_dt_limit``) run without complaint; above it
+#: the explicit area tension is linearly unstable (docs/membrane.md).
+DT_SAFETY = 1.0
+
+
+def area_dt_limit(physics, S0: float, dSdtau: float) -> float:
+    """Δt bound from the explicit area tension τⁿ = M_s (S(φⁿ) − S₀)/S₀.
+
+    In one step the tension changes S by ΔS ≈ −Δt·(dS/dτ)·τⁿ with
+    dS/dτ = (1/Pe) ∫ m(φ)|∇ω|² dx > 0 (the flux a uniform tension drives,
+    see ``MembraneStep.area_response``), so the deviation s = S − S₀ obeys
+    sⁿ⁺¹ = (1 − Δt·M_s·(dS/dτ)/S₀) sⁿ + (drift): forward Euler on a decay
+    of rate M_s (dS/dτ)/S₀. It is stable for Δt < 2 S₀ / (M_s dS/dτ).
+    """
+    if physics.M_s == 0 or dSdtau <= 0:
+        return math.inf
+    return 2.0 * S0 / (physics.M_s * dSdtau)
+
+
+class _Projector:
+    """L² projection onto P1 of ``rhs(v)`` (∫ out·v = ∫ rhs(v)), matrix and KSP built once."""
+
+    def __init__(self, V, rhs, prefix: str):
+        u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
+        dx = ufl.dx(domain=V.mesh)
+        self.M = fem.petsc.assemble_matrix(fem.form(u * v * dx))
+        self.M.assemble()
+        self.L = fem.form(rhs(v) * dx)
+        self.rhs = fem.petsc.create_vector(self.L)
+        self.ksp = make_ksp(V.mesh.comm, prefix, {"ksp_type": "cg", "pc_type": "jacobi",
+                                                  "ksp_rtol": 1e-12, "ksp_atol": 1e-14}, self.M)
+        self.out = fem.Function(V)
+
+    def __call__(self) -> fem.Function:
+        with self.rhs.localForm() as loc:
+            loc.set(0.0)
+        fem.petsc.assemble_vector(self.rhs, self.L)
+        self.rhs.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+        solve(self.ksp, self.rhs, self.out.vector, "L2 projection")
+        self.out.x.scatter_forward()
+        return self.out
+
+    def destroy(self):
+        for obj in (self.ksp, self.M, self.rhs):
+            obj.destroy()
+
+
+def _sub_to_P1(W, V) -> list[np.ndarray]:
+    """For each sub-space of W, the W-dof index of every (owned and ghost) V dof."""
+    n = V.dofmap.index_map.size_local + V.dofmap.index_map.num_ghosts
+    maps = []
+    for i in range(W.num_sub_spaces):
+        m = np.empty(n, dtype=np.int64)
+        m[V.dofmap.list.array] = W.sub(i).dofmap.list.array
+        maps.append(m)
+    return maps
+
+
+class MembraneEnergy:
+    """Free energy without flow, term by term from forms.energy (no kinetic part):
+
+        F = (1/Ca)∫κ(c)ω²/(2ε) + Cs∫σ(c)ζ_φ + Cn∫ζ_cζ_φ + (M_s/2)(S − S₀)²/S₀
+
+    ω is recomputed from φ as the L² projection of η(f'(φ)/ε − εΔφ) (not the
+    linearized ωⁿ⁺¹ the step returns), so F is a function of (φ, c) alone.
+    Also returned: ``bending_sharp`` = ∫κω²/(2εη) (the Helfrich ∫κH²/2 dS),
+    S = ∫ζ_φ, ``volume`` = ∫(1 + φ)/2 and ``phi_integral`` = ∫φ.
+    """
+
+    def __init__(self, state, cfg):
+        self.state, self.cfg = state, cfg
+        p, i = cfg.physics, cfg.interface
+        eps, dx = i.eps_phi, ufl.dx(domain=state.mesh)
+        phi, c = state.phi, state.c
+        self._omega = _Projector(state.V, lambda v: E.omega_rhs(phi, v, eps), "membrane_omega_")
+        om = self._omega.out
+        self._forms = {
+            "bending": fem.form(E.bending_energy(om, c, p, eps) * dx),
+            "bending_sharp": fem.form(E.bending_energy_sharp(om, c, p, eps) * dx),
+            "surface": fem.form(E.surface_energy(phi, c, p, eps) * dx),
+            "line": fem.form(E.line_energy(phi, c, p, eps, i.eps_c) * dx),
+            "S": fem.form(E.zeta(phi, eps) * dx),
+            "volume": fem.form((1 + phi) / 2 * dx),
+            "phi_integral": fem.form(phi * dx),
+        }
+
+    def __call__(self) -> dict[str, float]:
+        self._omega()
+        comm = self.state.comm
+        out = {k: comm.allreduce(fem.assemble_scalar(f), op=MPI.SUM) for k, f in self._forms.items()}
+        out["area"] = E.area_penalty(out["S"], self.state.S0, self.cfg.physics.M_s)
+        out["total"] = out["bending"] + out["surface"] + out["line"] + out["area"]
+        return out
+
+    @property
+    def omega(self) -> fem.Function:
+        """ω(φ) of the last call."""
+        return self._omega.out
+
+
+class MembraneStep:
+    """Step 1: (φ, ω, g)ⁿ⁺¹ from one linear solve (forms.membrane, MODEL.md Step 1).
+
+        (φⁿ⁺¹ − φⁿ)/Δt + ∇·(φⁿuⁿ) = (1/Pe) ∇·(m(φⁿ)∇gⁿ⁺¹)
+        gⁿ⁺¹ = bⁿωⁿ⁺¹ + (1/Ca)[κ(cⁿ)η f''(φⁿ)ωⁿ⁺¹/ε² − ηΔ(κ(cⁿ)ωⁿ⁺¹)] − ηε∇bⁿ·∇φⁿ
+        ωⁿ⁺¹ = η[(f'(φⁿ) + f''(φⁿ)(φⁿ⁺¹ − φⁿ))/ε − εΔφⁿ⁺¹]
+        bⁿ = −ω_cⁿcⁿ + Cn ζ_c(cⁿ) + M_s(S(φⁿ) − S₀)/S₀ + Cs σ(cⁿ)
+
+    Reads φⁿ, cⁿ, ω_cⁿ, uⁿ from the State, writes φ, ω, g back (c, ω_c, u
+    untouched). Forms compile once here; ``advance(dt)`` re-assembles the
+    matrix into the same Mat (f''(φⁿ), m(φⁿ), κ(cⁿ), bⁿ change every step).
+    The State's functions are captured: rebuild the step if the State is
+    rebuilt (new mesh, checkpoint).
+
+    Solver (cfg.solver.membrane): "direct" = MUMPS LU every step
+    (solvers.DIRECT); "iterative" = GMRES preconditioned by a MUMPS LU that
+    is kept over steps and refactored when GMRES needs more than
+    ``refactor_its`` iterations (ITERATIVE). Options ``-membrane_...``
+    override either.
+
+    Time step: τⁿ = M_s(S(φⁿ) − S₀)/S₀ is explicit. For the defaults
+    (Ca = 36, Cs = 27, M_s = 2000, Pe = 1000, ε = 0.05) the 2D step was
+    measured stable up to Δt = DT_STABLE_2D; see docs/membrane.md and
+    ``check_dt``, which warns above the measured bound.
+    """
+
+    prefix = "membrane_"
+
+    def __init__(self, state, cfg, refactor_its: int = 10):
+        self.state, self.cfg = state, cfg
+        p, i = cfg.physics, cfg.interface
+        mesh, comm = state.mesh, state.comm
+        eps = i.eps_phi
+        self.W = fem.FunctionSpace(mesh, mixed_element(mesh))
+        self.w = fem.Function(self.W)  # work solution: copied to the State only when finite
+        self._maps = _sub_to_P1(self.W, state.V)
+        self.dt = fem.Constant(mesh, PETSc.ScalarType(cfg.time.dt))  # Δt
+        self.tau = fem.Constant(mesh, PETSc.ScalarType(0.0))  # τⁿ = M_s (S(φⁿ) − S₀)/S₀
+        # b̃ⁿ as a P1 function, so that ∇b̃ⁿ exists (it contains |∇cⁿ|²)
+        self._b = _Projector(state.V, lambda v: b_expression(state.c, state.omega_c, p, i.eps_c) * v,
+                             "membrane_b_")
+        self._S = fem.form(E.zeta(state.phi, eps) * ufl.dx(domain=mesh))
+        a, L = membrane_form(self.W, state.phi, state.c, state.u, self._b.out, self.tau, self.dt, p, eps)
+        self._a, self._L = fem.form(a), fem.form(L)
+        self.A = fem.petsc.create_matrix(self._a)
+        self.rhs = fem.petsc.create_vector(self._L)
+        if math.isnan(state.S0):
+            state.S0 = self.area()
+
+        self.iterative = cfg.solver.membrane == "iterative"
+        self.refactor_its = refactor_its
+        self._refactor = True  # iterative: factor on the first solve
+        self.ksp = make_ksp(comm, self.prefix, ITERATIVE if self.iterative else DIRECT, self.A)
+        if self.iterative:
+            self.ksp.setInitialGuessNonzero(True)  # the last step's solution is close
+        self.last_its = 0
+        self.n_factorizations = 0
+        self.check_dt(cfg.time.dt)
+
+    # ------------------------------------------------------------ helpers
+    def area(self) -> float:
+        """S(φ) = ∫ζ_φ of the State's φ."""
+        return self.state.comm.allreduce(fem.assemble_scalar(self._S), op=MPI.SUM)
+
+    def check_dt(self, dt: float) -> None:
+        """Warn when Δt exceeds the measured stability bound (docs/membrane.md)."""
+        pass
+
+    def _assemble(self) -> None:
+        self.A.zeroEntries()
+        fem.petsc.assemble_matrix(self.A, self._a)
+        self.A.assemble()
+        with self.rhs.localForm() as loc:
+            loc.set(0.0)
+        fem.petsc.assemble_vector(self.rhs, self._L)
+        self.rhs.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+
+    def _solve(self) -> None:
+        if not self.iterative:
+            solve(self.ksp, self.rhs, self.w.vector, "membrane step")
+            self.n_factorizations += 1
+            return
+        # Reuse the last factorization; refactor when it has gone stale.
+        for attempt in (0, 1):
+            refactor = self._refactor or attempt == 1
+            self.ksp.setReusePreconditioner(not refactor)
+            if attempt == 1:
+                self._load_state_into_w()  # a failed GMRES leaves garbage as initial guess
+            try:
+                its = solve(self.ksp, self.rhs, self.w.vector, "membrane step")
+            except SolverError:
+                if refactor:
+                    raise
+                log.info("membrane: GMRES failed with a stale factorization; refactoring")
+                continue
+            self.n_factorizations += refactor
+            self._refactor = its > self.refactor_its
+            self.last_its = its
+            return
+
+    def _load_state_into_w(self) -> None:
+        s = self.state
+        for m, f in zip(self._maps, (s.phi, s.omega, s.g)):
+            self.w.x.array[m] = f.x.array
+
+    # ------------------------------------------------------------ the step
+    def advance(self, dt: float) -> None:
+        """One step n → n+1 of length dt: solve, check, write φ, ω, g into the State.
+
+        Raises SolverError (State untouched) if the solve fails or is not finite."""
+        s = self.state
+        if dt != float(self.dt.value):
+            self.check_dt(dt)
+        self.dt.value = dt
+        self.tau.value = area_tension(self.area(), s.S0, self.cfg.physics.M_s)
+        self._b()
+        self._assemble()
+        if self.iterative:
+            self._load_state_into_w()
+        self._solve()
+        self.w.x.scatter_forward()
+        finite = bool(np.isfinite(self.w.x.array).all())
+        if not s.comm.allreduce(finite, op=MPI.LAND):
+            raise SolverError(f"membrane step: non-finite (φ, ω, g) at t = {s.t:g}, dt = {dt:g}; "
+                              "State left at the previous step")
+        for m, f in zip(self._maps, (s.phi, s.omega, s.g)):
+            f.x.array[:] = self.w.x.array[m]
+
+    def destroy(self) -> None:
+        for obj in (self.ksp, self.A, self.rhs):
+            obj.destroy()
+        self._b.destroy()
+
+
+def relax(state, cfg, n_steps: int, dt: float | None = None, callback=None,
+          step: MembraneStep | None = None) -> list[dict[str, float]]:
+    """No-flow relaxation: ``n_steps`` membrane steps with c, ω_c and u held fixed.
+
+    Advances state.t and state.step. Returns the energies (MembraneEnergy) at
+    the start and after every step (n_steps + 1 dicts). ``callback(state,
+    energies)`` runs after every step; raise from it to stop.
+    """
+    dt = cfg.time.dt if dt is None else dt
+    step = step or MembraneStep(state, cfg)
+    energy = MembraneEnergy(state, cfg)
+    out = [energy()]
+    for _ in range(n_steps):
+        step.advance(dt)
+        state.t += dt
+        state.step += 1
+        out.append(energy())
+        if callback is not None:
+            callback(state, out[-1])
+    return out

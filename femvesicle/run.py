@@ -1,0 +1,106 @@
+"""Run driver: config → mesh → initial state → steps → run folder.
+
+    run(cfg, out="runs/x")      # from Python
+    femvesicle run CONFIG.toml --set time.t_end=1 --out runs/x   # from the shell
+
+Modes (chosen from the config, stated in the log):
+- ``time.t_end = 0``: set up the vesicle and write its diagnostics and fields;
+- ``physics.fix_membrane = true``: composition only, φ held, u ≡ 0 (section 3.1);
+- ``physics.flow = "none"``: membrane and composition steps with u ≡ 0;
+- ``physics.flow = "shear"``: the coupled stepper (fluid steps, issue 5).
+"""
+from __future__ import annotations
+
+import math
+import time as _time
+from dataclasses import dataclass
+from pathlib import Path
+
+from mpi4py import MPI
+
+from femvesicle import config as _config
+from femvesicle.diagnostics import Diagnostics
+from femvesicle.initial import initial_state
+from femvesicle.io import RunWriter, check_output_dir, logger, setup_logging
+from femvesicle.progress import Progress
+
+
+class ModeError(_config.ConfigError):
+    """The configuration asks for a run mode femvesicle cannot do (yet)."""
+
+
+def run_mode(cfg) -> str:
+    if cfg.time.t_end == 0:
+        return "setup"
+    if cfg.physics.fix_membrane:
+        return "fixed-membrane"
+    if cfg.physics.flow == "none":
+        return "no-flow"
+    return "shear"
+
+
+def make_stepper(state, cfg):
+    """The object whose ``advance(dt)`` moves the state one step in this run mode."""
+    mode = run_mode(cfg)
+    if mode == "shear":
+        raise ModeError("config: physics.flow = 'shear' needs the fluid and coupled steps, "
+                        "which are not in this version; use physics.flow = 'none' or fix_membrane = true")
+    from femvesicle.stepper import make as make_steps
+
+    return make_steps(state, cfg, mode)
+
+
+def default_out() -> Path:
+    return Path("runs") / _time.strftime("run-%Y%m%d-%H%M%S")
+
+
+@dataclass
+class RunResult:
+    out: Path
+    rows: list[dict]
+    state: object
+
+
+def run(cfg=None, out: str | Path | None = None, quiet: bool = False, overwrite: bool = False,
+        comm=MPI.COMM_WORLD) -> RunResult:
+    """Run one configuration (default: the built-in one) into the folder ``out``."""
+    cfg = cfg if cfg is not None else _config.load()
+    if run_mode(cfg) == "shear":
+        make_stepper(None, cfg)  # refuse before anything is written
+    out = Path(out) if out is not None else Path(comm.bcast(str(default_out()) if comm.rank == 0 else None))
+    check_output_dir(comm, out, overwrite)
+    setup_logging(comm, quiet, out / "run.log" if comm.rank == 0 else None)
+    logger.info("femvesicle run: mode %s, output %s, %d rank(s)", run_mode(cfg), out, comm.size)
+
+    from femvesicle.meshes.box import mesh_from_config
+
+    mesh, _, facet_tags = mesh_from_config(comm, cfg)
+    state = initial_state(mesh, facet_tags, cfg)
+    diag = Diagnostics(state, cfg)
+    rows = []
+    with RunWriter(comm, out, cfg, mesh, overwrite=overwrite, xdmf=cfg.output.xdmf) as writer:
+        def output():
+            row = diag.row(state)
+            rows.append(row)
+            writer.write_row(row)
+            writer.write_fields(state)
+            return row
+
+        row = output()
+        logger.info("t = 0: volume %.6g, area %.6g, reduced volume %.4f, theta %.2f deg, a_ld %.4f, "
+                    "E_total %.6g", row["volume"], row["area"], row["reduced_volume"], row["theta_deg"],
+                    row["a_ld"], row["E_total"])
+        if run_mode(cfg) != "setup":
+            steps = make_stepper(state, cfg)
+            dt, n = cfg.time.dt, max(1, math.ceil(cfg.time.t_end / cfg.time.dt - 1e-9))
+            with Progress(comm, cfg.time.t_end, quiet) as bar:
+                for k in range(1, n + 1):
+                    steps.advance(dt)
+                    state.step, state.t = k, k * dt
+                    if k % cfg.output.every == 0 or k == n:
+                        row = output()
+                        bar.update(state.t, dt, row)
+                    else:
+                        bar.update(state.t, dt)
+    logger.info("done: %d output rows in %s", len(rows), out)
+    return RunResult(out=out, rows=rows, state=state)

@@ -1,0 +1,89 @@
+"""Configuration: defaults, overrides, the resolved file, and clear errors for bad input."""
+import pytest
+
+from femvesicle import config
+from femvesicle.config import ConfigError
+
+
+def test_defaults_match_model():
+    cfg = config.load()
+    p = cfg.physics
+    # MODEL.md case V2
+    assert (p.Re, p.Ca, p.Pe, p.Pe_Gamma, p.Cs, p.M_s, p.gamma, p.mu_ratio) == (3e-4, 36, 1000, 10, 27, 2000, 1, 1)
+    assert cfg.interface.eps_phi == cfg.interface.eps_c == 0.05
+    assert cfg.mesh.dim == 2 and cfg.vesicle.shape == "ellipse" and cfg.mesh.half_lengths == (2.0, 2.0)
+    assert cfg.mesh.band_width == pytest.approx(6 * 0.05)
+
+
+def test_dimension_dependent_defaults():
+    cfg = config.load(overrides=["mesh.dim=3"])
+    assert cfg.vesicle.shape == "ellipsoid" and cfg.vesicle.axes == (1.0, 0.7, 0.7)
+    assert cfg.mesh.half_lengths == (2.0, 2.0, 2.0) and cfg.vesicle.center == (0.0, 0.0, 0.0)
+
+
+def test_overrides_and_roundtrip(tmp_path):
+    cfg = config.load(overrides=["physics.Ca=0.03", "vesicle.shape=circle", "composition.init='random'",
+                                 "time.dt=5e-4", "physics.fix_membrane=true"])
+    assert cfg.physics.Ca == 0.03 and cfg.vesicle.shape == "circle" and cfg.physics.fix_membrane
+    f = tmp_path / "c.toml"
+    f.write_text(cfg.to_toml())
+    assert config.load(f) == cfg  # the resolved config reproduces the run
+    assert cfg.replace(time={"dt": 1e-2}).time.dt == 1e-2
+
+
+def test_int_accepted_for_float_and_frozen():
+    cfg = config.load(overrides=["physics.Ca=36"])
+    assert isinstance(cfg.physics.Ca, float)
+    with pytest.raises(Exception):
+        cfg.physics.Ca = 1.0
+
+
+BAD = [
+    # (file text or override list, words the message must contain)
+    ("[mesh]\ndimm = 2\n", ["mesh.dimm", "known keys"]),
+    ("[meshes]\ndim = 2\n", ["[meshes]", "known sections"]),
+    ("[interface]\neps_phi = 0.0\n", ["interface.eps_phi", "> 0"]),
+    ("[interface]\neps_phi = -0.05\n", ["interface.eps_phi", "> 0"]),
+    ("[composition]\na_ld = 1.5\n", ["composition.a_ld", "[0, 1]"]),
+    ("[composition]\na_ld = -0.1\n", ["composition.a_ld", "[0, 1]"]),
+    ("[time]\ndt = 0\n", ["time.dt", "> 0"]),
+    ("[time]\ndt = \"small\"\n", ["time.dt", "number"]),
+    ("[vesicle]\naxes = [1.9, 0.7]\n", ["does not fit the box", "mesh.half_lengths[0]"]),
+    ("[mesh]\ndim = 3\n[vesicle]\naxes = [1.0, 0.7, 1.8]\n", ["does not fit the box"]),
+    ("[vesicle]\nshape = \"cube\"\n", ["vesicle.shape", "circle", "ellipsoid"]),
+    ("[vesicle]\nshape = \"sphere\"\n", ["vesicle.shape", "mesh.dim = 3"]),
+    ("[mesh]\ndim = 4\n", ["mesh.dim", "2 or 3"]),
+    ("[mesh]\nh_membrane = 0.2\n", ["mesh.h_membrane", "eps_phi"]),
+    ("[physics]\nflow = \"poiseuille\"\n", ["physics.flow", "shear"]),
+    ("[physics]\nfix_membrane = 1\n", ["physics.fix_membrane", "true or false"]),
+    ("[physics]\nCa = -1\n", ["physics.Ca", "> 0"]),
+    ("[output]\nevery = 0\n", ["output.every", ">= 1"]),
+    ("[output]\nevery = 2.5\n", ["output.every", "integer"]),
+    ("[vesicle]\naxes = [1.0]\n", ["vesicle.axes", "2"]),
+    ("mesh = 3\n", ["[mesh]", "table"]),
+    ("[mesh\n", ["not valid TOML"]),
+]
+
+
+@pytest.mark.parametrize("text, words", BAD, ids=[b[1][0] for b in BAD])
+def test_bad_config_named_clearly(tmp_path, text, words):
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    with pytest.raises(ConfigError) as e:
+        config.load(f)
+    msg = str(e.value)
+    for w in words:
+        assert w in msg, msg
+    assert "\n" not in msg  # one message
+
+
+def test_bad_override():
+    with pytest.raises(ConfigError, match="section.key=value"):
+        config.load(overrides=["Ca=3"])
+    with pytest.raises(ConfigError, match="physics.Caa"):
+        config.load(overrides=["physics.Caa=3"])
+
+
+def test_missing_file():
+    with pytest.raises(ConfigError, match="does not exist"):
+        config.load("/nonexistent/x.toml")
