@@ -1,0 +1,133 @@
+"""Run folder, CLI and ParaView: what a user gets from `femvesicle run`."""
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from femvesicle import config
+from femvesicle.cli import main
+from femvesicle.diagnostics import COLUMNS
+from femvesicle.io import OutputError, RunWriter, read_csv
+from femvesicle.run import run
+from helpers import setup
+
+FAST = ["mesh.h_membrane=0.05", "mesh.h_bulk=0.25"]
+
+
+@pytest.mark.mpi
+def test_default_setup_run_writes_run_folder(shared_tmp):
+    out = shared_tmp / "default"
+    cfg = config.load(overrides=FAST)
+    res = run(cfg, out=out, quiet=True)
+    assert (out / "config.toml").is_file() and (out / "fields.xdmf").is_file() and (out / "run.log").is_file()
+    assert config.load(out / "config.toml") == cfg  # the resolved config is in the folder
+    d = read_csv(out / "diagnostics.csv")
+    assert tuple(d) == COLUMNS and len(d["t"]) == 1
+    assert d["a_ld"][0] == pytest.approx(0.5, rel=1e-2)  # default: one l_d cap, a_ld 0.5
+    assert d["n_ld_domains"][0] == 1 and d["theta_deg"][0] == pytest.approx(0.0, abs=0.5)
+    assert res.rows[0]["volume"] == pytest.approx(d["volume"][0])
+
+
+def test_cli_default_and_config_command(tmp_path, capsys):
+    assert main(["run", "--quiet", "--out", str(tmp_path / "r"), "--set", "mesh.h_membrane=0.05"]) == 0
+    assert (tmp_path / "r" / "diagnostics.csv").is_file()
+    # the same folder again is refused: an earlier run is never overwritten silently
+    assert main(["run", "--quiet", "--out", str(tmp_path / "r")]) == 2
+    assert "already holds a run" in capsys.readouterr().err
+    assert main(["config", "--set", "mesh.dim=3"]) == 0
+    assert 'shape = "ellipsoid"' in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("overrides, words", [
+    (["physics.Caa=1"], "physics.Caa"),
+    (["composition.a_ld=2"], "composition.a_ld"),
+    (["time.dt=-1"], "time.dt"),
+    (["vesicle.axes=[1.95,0.5]"], "does not fit"),
+])
+def test_bad_config_writes_nothing(tmp_path, capsys, overrides, words):
+    out = tmp_path / "bad"
+    args = ["run", "--quiet", "--out", str(out)]
+    for o in overrides:
+        args += ["--set", o]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert words in err and err.count("error") == 1
+    assert not out.exists()
+
+
+def test_bad_config_file_writes_nothing(tmp_path, capsys):
+    f = tmp_path / "c.toml"
+    f.write_text("[interface]\neps_phi = 0\n")
+    assert main(["run", str(f), "--out", str(tmp_path / "o")]) == 2
+    assert "interface.eps_phi" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.skipif(os.geteuid() == 0 and not os.environ.get("FEMVESICLE_TEST_CHMOD"),
+                    reason="root ignores permission bits; the unwritable case is tested with a file path")
+def test_unwritable_output_chmod(tmp_path):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    with pytest.raises(OutputError, match="not writable"):
+        run(config.load(overrides=FAST), out=ro / "x", quiet=True)
+
+
+def test_unwritable_output_folder(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert main(["run", "--quiet", "--out", str(blocker / "sub")]) == 2
+    assert "not writable" in capsys.readouterr().err
+    assert main(["run", "--quiet", "--out", str(blocker)]) == 2
+    assert "not a folder" in capsys.readouterr().err
+
+
+def test_unimplemented_mode_refused_before_output(tmp_path):
+    with pytest.raises(config.ConfigError, match="physics.flow = 'shear'"):
+        run(config.load(overrides=FAST + ["physics.flow='shear'", "time.t_end=1"]), out=tmp_path / "s")
+    assert not (tmp_path / "s").exists()
+
+
+def test_writer_refuses_nan_fields(tmp_path):
+    cfg, st, _ = setup(FAST, comm=MPI.COMM_SELF)
+    with RunWriter(MPI.COMM_SELF, tmp_path, cfg, st.mesh) as w:
+        w.write_fields(st)
+        st.phi.x.array[0] = np.nan
+        with pytest.raises(FloatingPointError):
+            w.write_fields(st)
+
+
+def _pvbatch(xdmf: Path) -> dict:
+    exe = shutil.which("pvbatch")
+    assert exe, "pvbatch missing: dev.sh installs paraview (Debian)"
+    cmd = ["xvfb-run", "-a", exe, str(Path(__file__).with_name("paraview_inspect.py")), str(xdmf)]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    line = [l for l in p.stdout.splitlines() if l.startswith("PVJSON")]
+    assert p.returncode == 0 and line, p.stdout + p.stderr
+    return json.loads(line[-1][len("PVJSON"):])
+
+
+def test_paraview_opens_time_series(tmp_path):
+    """ParaView's own XDMF reader sees every field, every time step, with the written values."""
+    cfg, st, _ = setup(FAST, comm=MPI.COMM_SELF)
+    times = [0.0, 0.5, 1.25]
+    with RunWriter(MPI.COMM_SELF, tmp_path, cfg, st.mesh) as w:
+        for k, t in enumerate(times):
+            st.t = t
+            st.lam.x.array[:] = k  # a marker per time step
+            w.write_fields(st)
+    seen = _pvbatch(tmp_path / "fields.xdmf")
+    assert seen["times"] == pytest.approx(times)
+    assert set(seen["arrays"]) >= {"phi", "omega", "g", "c", "omega_c", "p", "lam", "u"}
+    assert seen["points"] == st.mesh.geometry.x.shape[0]
+    assert [a["range"] for a in seen["arrays"]["lam"]] == [[0, 0], [1, 1], [2, 2]]
+    assert seen["arrays"]["u"][0]["components"] == 3  # ParaView pads 2D vectors to 3
+    lo, hi = seen["arrays"]["phi"][0]["range"]
+    assert -1 <= lo < -0.99 and 0.99 < hi <= 1
