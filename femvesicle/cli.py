@@ -30,6 +30,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from femvesicle.config import ConfigError, load
     from femvesicle.io import OutputError
+    from femvesicle.meshes.box import MeshError
+    from femvesicle.solvers import SolverError
 
     comm = MPI.COMM_WORLD
     try:
@@ -41,10 +43,14 @@ def main(argv: list[str] | None = None) -> int:
         from femvesicle.run import run
 
         run(cfg, out=args.out, quiet=args.quiet, overwrite=args.overwrite, comm=comm)
-    except (ConfigError, OutputError) as e:
+    except (ConfigError, OutputError, MeshError) as e:
         if comm.rank == 0:
             print(f"femvesicle: error: {e}", file=sys.stderr)
         return 2
+    except SolverError as e:
+        if comm.rank == 0:
+            print(f"femvesicle: solver failed: {e} (rows written so far are kept)", file=sys.stderr)
+        return 3
     return 0
 
 

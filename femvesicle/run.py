@@ -23,6 +23,7 @@ from femvesicle.diagnostics import Diagnostics
 from femvesicle.initial import initial_state
 from femvesicle.io import RunWriter, check_output_dir, logger, setup_logging
 from femvesicle.progress import Progress
+from femvesicle.solvers import SolverError
 
 
 class ModeError(_config.ConfigError):
@@ -96,6 +97,9 @@ def run(cfg=None, out: str | Path | None = None, quiet: bool = False, overwrite:
             with Progress(comm, cfg.time.t_end, quiet) as bar:
                 for k in range(1, n + 1):
                     steps.advance(dt)
+                    if not state.all_finite():  # steps refuse NaN solves; this guards the rest
+                        raise SolverError(f"non-finite fields after step {k} (t = {k * dt:.6g}); "
+                                          f"nothing of this step was written; reduce time.dt")
                     state.step, state.t = k, k * dt
                     if k % cfg.output.every == 0 or k == n:
                         row = output()

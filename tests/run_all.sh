@@ -4,4 +4,4 @@ set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 python -m pytest -q -m "not slow" "$@"
 echo "[tests] MPI subset on 2 ranks"
-mpirun -n 2 --oversubscribe python -m pytest -q -m "mpi and not slow" -p no:cacheprovider "$@"
+mpirun -n 2 --oversubscribe python -m pytest -q --color=no -m "mpi and not slow" -p no:cacheprovider "$@"
