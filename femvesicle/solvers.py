@@ -30,14 +30,18 @@ def make_ksp(comm, prefix: str, defaults: dict, A: PETSc.Mat | None = None) -> P
     """A KSP with options prefix ``prefix``; ``defaults`` are set only where the user
     gave no ``-<prefix>option`` on the command line or in PETSC_OPTIONS."""
     opts = PETSc.Options()
+    ours = [prefix + k for k in defaults if not opts.hasName(prefix + k)]
     for key, value in defaults.items():
-        if not opts.hasName(prefix + key):
+        if prefix + key in ours:
             opts.setValue(prefix + key, value)
     ksp = PETSc.KSP().create(comm)
     ksp.setOptionsPrefix(prefix)
     if A is not None:
         ksp.setOperators(A)
     ksp.setFromOptions()
+    # Defaults must not outlive this KSP: a later KSP with the same prefix would take them as user options.
+    for name in ours:
+        opts.delValue(name)
     return ksp
 
 
