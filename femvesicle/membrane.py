@@ -39,23 +39,11 @@ ITERATIVE = {
     "mat_mumps_icntl_24": 1,
 }
 
-#: Largest Δt / Δt_area (see ``area_dt_limit``) run without complaint; above it
-#: the explicit area tension is linearly unstable (docs/membrane.md).
-DT_SAFETY = 1.0
-
-
-def area_dt_limit(physics, S0: float, dSdtau: float) -> float:
-    """Δt bound from the explicit area tension τⁿ = M_s (S(φⁿ) − S₀)/S₀.
-
-    In one step the tension changes S by ΔS ≈ −Δt·(dS/dτ)·τⁿ with
-    dS/dτ = (1/Pe) ∫ m(φ)|∇ω|² dx > 0 (the flux a uniform tension drives,
-    see ``MembraneStep.area_response``), so the deviation s = S − S₀ obeys
-    sⁿ⁺¹ = (1 − Δt·M_s·(dS/dτ)/S₀) sⁿ + (drift): forward Euler on a decay
-    of rate M_s (dS/dτ)/S₀. It is stable for Δt < 2 S₀ / (M_s dS/dτ).
-    """
-    if physics.M_s == 0 or dSdtau <= 0:
-        return math.inf
-    return 2.0 * S0 / (physics.M_s * dSdtau)
+#: Largest Δt measured energy-stable for the defaults (Ca 36, Cs 27, M_s 2000,
+#: Pe 1000, ε 0.05) from the equilibrium profile, per dimension; above it the
+#: first step already raises F (docs/membrane.md). The limit comes from f'
+#: linearized about φⁿ (it is the same with M_s = 0), not from the area penalty.
+DT_STABLE = {2: 10.0, 3: 10.0}
 
 
 class _Projector:
@@ -159,10 +147,18 @@ class MembraneStep:
     ``refactor_its`` iterations (ITERATIVE). Options ``-membrane_...``
     override either.
 
-    Time step: τⁿ = M_s(S(φⁿ) − S₀)/S₀ is explicit. For the defaults
-    (Ca = 36, Cs = 27, M_s = 2000, Pe = 1000, ε = 0.05) the 2D step was
-    measured stable up to Δt = DT_STABLE_2D; see docs/membrane.md and
-    ``check_dt``, which warns above the measured bound.
+    Time step (docs/membrane.md). For the defaults (Ca = 36, Cs = 27,
+    M_s = 2000, Pe = 1000, ε = 0.05), from the equilibrium profile, F
+    decreased at every step for Δt ≤ 10 in 2D (h/ε = 0.25 … 0.8); the first
+    step raised F from Δt ≈ 15–20 on, with or without the area penalty: the
+    bound comes from linearizing f' about φⁿ. ``check_dt`` warns above
+    DT_STABLE. The explicit area tension τⁿ = M_s(S(φⁿ) − S₀)/S₀ is the
+    danger far from equilibrium: as a lagged feedback it is stable for a
+    gain G = M_s (∂S/∂τ)/S₀ < 2 (measured G ≤ 0.14 at Δt ≤ 10 near
+    equilibrium), but from the paper's twice-wide profile S falls 10 % in
+    one step at Δt = 10⁻², τ jumps to −8 Cs and the run explodes (it runs at
+    10⁻³). ``advance`` warns when one step changes τ by more than 2 Cs·min σ
+    or when the change of τ oscillates and grows (``_check_area_feedback``).
     """
 
     prefix = "membrane_"
@@ -196,6 +192,8 @@ class MembraneStep:
             self.ksp.setInitialGuessNonzero(True)  # the last step's solution is close
         self.last_its = 0
         self.n_factorizations = 0
+        self._d_tau = 0.0  # last step's change of τ (area-feedback check)
+        self._warned_at = -(10**9)
         self.check_dt(cfg.time.dt)
 
     # ------------------------------------------------------------ helpers
@@ -204,8 +202,34 @@ class MembraneStep:
         return self.state.comm.allreduce(fem.assemble_scalar(self._S), op=MPI.SUM)
 
     def check_dt(self, dt: float) -> None:
-        """Warn when Δt exceeds the measured stability bound (docs/membrane.md)."""
-        pass
+        """Warn when Δt exceeds the measured stability bound DT_STABLE (docs/membrane.md)."""
+        limit = DT_STABLE[self.state.dim]
+        if dt > limit:
+            log.warning("membrane: dt = %g exceeds %g, the largest time step measured stable for "
+                        "the membrane step (%dD, default physics): the f' linearization about phi^n "
+                        "raises the energy from dt ~ 15 on (docs/membrane.md)", dt, limit, self.state.dim)
+
+    def _check_area_feedback(self, S_old: float, S_new: float) -> None:
+        """Warn when the explicit area tension τ = M_s(S − S₀)/S₀ misbehaves (class docstring).
+
+        The lag makes τ a forward-Euler feedback τⁿ⁺¹ − τ* ≈ (1 − G)(τⁿ − τ*)
+        with gain G = M_s (∂S/∂τ)/S₀: it is unstable for G > 2, which shows as
+        a change Δτ that flips sign and grows from one step to the next. A
+        single change larger than twice the surface tension Cs·min σ flips
+        the sign of the total tension bⁿ and is flagged at once."""
+        p, s = self.cfg.physics, self.state
+        d_tau = area_tension(S_new, s.S0, p.M_s) - float(self.tau.value)
+        d_prev, self._d_tau = self._d_tau, d_tau
+        scale = p.Cs * min(1.0, p.sigma_S)
+        growing = d_tau * d_prev < 0 and abs(d_tau) > abs(d_prev) > 1e-3 * scale
+        if (abs(d_tau) > 2 * scale or growing) and s.step - self._warned_at > 100:
+            self._warned_at = s.step  # at most one warning per 100 steps
+            log.warning("membrane: the explicit area tension tau = M_s (S - S0)/S0 changed by %.3g in one "
+                        "step (%s; S/S0 - 1 = %.3g, surface tension Cs min(sigma) = %.3g): the explicit "
+                        "area penalty is unstable at dt = %g here; reduce time.dt or start from the "
+                        "equilibrium profile (docs/membrane.md)", d_tau,
+                        "oscillating and growing" if growing else "more than twice the surface tension",
+                        S_new / s.S0 - 1, scale, float(self.dt.value))
 
     def _assemble(self) -> None:
         self.A.zeroEntries()
@@ -224,7 +248,7 @@ class MembraneStep:
         # Reuse the last factorization; refactor when it has gone stale.
         for attempt in (0, 1):
             refactor = self._refactor or attempt == 1
-            self.ksp.setReusePreconditioner(not refactor)
+            self.ksp.getPC().setReusePreconditioner(not refactor)
             if attempt == 1:
                 self._load_state_into_w()  # a failed GMRES leaves garbage as initial guess
             try:
@@ -253,7 +277,8 @@ class MembraneStep:
         if dt != float(self.dt.value):
             self.check_dt(dt)
         self.dt.value = dt
-        self.tau.value = area_tension(self.area(), s.S0, self.cfg.physics.M_s)
+        S_old = self.area()
+        self.tau.value = area_tension(S_old, s.S0, self.cfg.physics.M_s)
         self._b()
         self._assemble()
         if self.iterative:
@@ -266,6 +291,7 @@ class MembraneStep:
                               "State left at the previous step")
         for m, f in zip(self._maps, (s.phi, s.omega, s.g)):
             f.x.array[:] = self.w.x.array[m]
+        self._check_area_feedback(S_old, self.area())
 
     def destroy(self) -> None:
         for obj in (self.ksp, self.A, self.rhs):

@@ -1,0 +1,94 @@
+"""Step 1 of the split-step scheme: the membrane (φ, ω, g)ⁿ⁺¹ (MODEL.md, "Step 1").
+
+One linear system on P1 × P1 × P1, with f' and f'' linearized about φⁿ by a
+first-order Taylor expansion, and everything that depends on c, ω_c, u and on
+the area S taken at tⁿ:
+
+    (φⁿ⁺¹ − φⁿ)/Δt + ∇·(φⁿ uⁿ) = (1/Pe) ∇·( m(φⁿ) ∇gⁿ⁺¹ )
+    gⁿ⁺¹ = bⁿ ωⁿ⁺¹ + (1/Ca)[ κ(cⁿ) η f''(φⁿ)/ε² ωⁿ⁺¹ − η Δ(κ(cⁿ) ωⁿ⁺¹) ] − η ε ∇bⁿ·∇φⁿ
+    ωⁿ⁺¹ = η [ (f'(φⁿ) + f''(φⁿ)(φⁿ⁺¹ − φⁿ))/ε − ε Δφⁿ⁺¹ ]
+    bⁿ   = −ω_cⁿ cⁿ + Cn ζ_c(cⁿ) + M_s (S(φⁿ) − S₀)/S₀ + Cs σ(cⁿ)
+
+(ε = ε_φ, η = η_φ).  bⁿ splits into a field and a number,
+
+    bⁿ = b̃ⁿ + τⁿ,   b̃ⁿ = −ω_cⁿ cⁿ + Cn ζ_c(cⁿ) + Cs σ(cⁿ),   τⁿ = M_s (S(φⁿ) − S₀)/S₀,
+
+b̃ⁿ contains |∇cⁿ|² (in ζ_c), so it is L²-projected to P1 (``b_expression``)
+before ∇bⁿ = ∇b̃ⁿ is taken; τⁿ is a ``fem.Constant`` (the constant is exact in
+P1, so b̃ₕ + τ is the projection of bⁿ).  Δt is a ``fem.Constant`` too: the
+forms compile once and only the constants and coefficients change per step.
+
+Weak form, tests (v, q, r) for the (φ, ω, g) rows, no-flux natural BCs
+(m∇g·n = 0, ∇φ·n = 0, ∇(κω)·n = 0), the φ row multiplied by Δt:
+
+    ∫ φ v + Δt/Pe ∫ m(φⁿ) ∇g·∇v                    = ∫ φⁿ v − Δt ∫ ∇·(φⁿuⁿ) v
+    ∫ ω q − η ∫ [ f''(φⁿ) φ q/ε + ε ∇φ·∇q ]        = η ∫ (f'(φⁿ) − f''(φⁿ) φⁿ) q/ε
+    ∫ g r − ∫ bⁿ ω r − (1/Ca) ∫ [ κ η f''(φⁿ)/ε² ω r + η ∇(κω)·∇r ]
+                                                   = − η ε ∫ (∇b̃ⁿ·∇φⁿ) r
+
+The advection term is kept in divergence form (not integrated by parts), as
+the scheme writes it; with ∇·u = 0 and φ = −1 on the walls its integral is
+−∫u·n = 0, so ∫φ is conserved.
+"""
+from __future__ import annotations
+
+import ufl
+
+from femvesicle.forms.energy import ETA, fprime, fsecond, kappa, mobility, sigma, zeta
+
+
+def mixed_element(mesh) -> ufl.MixedElement:
+    """P1 × P1 × P1 for (φ, ω, g)."""
+    P1 = ufl.FiniteElement("Lagrange", mesh.ufl_cell(), 1)
+    return ufl.MixedElement([P1, P1, P1])
+
+
+def b_expression(c, omega_c, p, eps_c):
+    """b̃ⁿ = −ω_cⁿ cⁿ + Cn ζ_c(cⁿ) + Cs σ(cⁿ): bⁿ without the area-penalty tension τⁿ.
+
+    Uniform c = ±1 with ω_c = 0 gives the constant Cs σ(±1)."""
+    return -omega_c * c + p.Cn * zeta(c, eps_c) + p.Cs * sigma(c, p.sigma_S)
+
+
+def area_tension(S, S0, M_s):
+    """τⁿ = M_s (S(φⁿ) − S₀)/S₀: the explicit area-penalty tension (a number)."""
+    return M_s * (S - S0) / S0
+
+
+def membrane_form(W, phi_n, c_n, u_n, b_n, tau, dt, p, eps, eta=ETA):
+    """Bilinear and linear forms (a, L) of Step 1 on the mixed space W = P1³.
+
+    Args:
+        W: mixed space (φ, ω, g).
+        phi_n, c_n: φⁿ, cⁿ (P1 functions).
+        u_n: uⁿ (vector function; zero in no-flow runs).
+        b_n: b̃ⁿ projected to P1 (see ``b_expression``).
+        tau: τⁿ = M_s (S(φⁿ) − S₀)/S₀ as a fem.Constant.
+        dt: Δt as a fem.Constant.
+        p: PhysicsConfig (Pe, Ca, κ_B).
+        eps: ε_φ.
+
+    Returns (a, L) as UFL forms; see the module docstring for the equations.
+    """
+    phi, om, g = ufl.TrialFunctions(W)
+    v, q, r = ufl.TestFunctions(W)
+    dx = ufl.dx(domain=W.mesh)
+    grad, inner = ufl.grad, ufl.inner
+
+    m = mobility(phi_n)
+    f1, f2 = fprime(phi_n), fsecond(phi_n)
+    k = kappa(c_n, p.kappa_B)
+    b = b_n + tau
+
+    # (φ − φⁿ)/Δt + ∇·(φⁿuⁿ) = (1/Pe) ∇·(m ∇g), times Δt
+    a_phi = phi * v * dx + dt / p.Pe * m * inner(grad(g), grad(v)) * dx
+    L_phi = phi_n * v * dx - dt * ufl.div(phi_n * u_n) * v * dx
+    # ω = η[(f'(φⁿ) + f''(φⁿ)(φ − φⁿ))/ε − εΔφ]
+    a_om = om * q * dx - eta * (f2 * phi * q / eps + eps * inner(grad(phi), grad(q))) * dx
+    L_om = eta * (f1 - f2 * phi_n) * q / eps * dx
+    # g = b ω + (1/Ca)[κ η f'' ω/ε² − η Δ(κω)] − η ε ∇b·∇φⁿ
+    a_g = (g * r - b * om * r
+           - (k * eta * f2 / eps**2 * om * r + eta * inner(grad(k * om), grad(r))) / p.Ca) * dx
+    L_g = -eta * eps * inner(grad(b_n), grad(phi_n)) * r * dx
+
+    return a_phi + a_om + a_g, L_phi + L_om + L_g
