@@ -61,22 +61,6 @@ ITERATIVE = {
 
 PREFIX = "composition_"
 
-#: Keys this module inserted into the PETSc options database as defaults.  The
-#: database outlives a KSP: without removing them, a later CompositionStep with
-#: another solver choice would take the previous step's defaults for user options.
-_inserted_defaults: set[str] = set()
-
-
-def _make_ksp(comm, defaults: dict, A) -> PETSc.KSP:
-    """solvers.make_ksp with prefix ``composition_``, after removing our own earlier defaults."""
-    opts = PETSc.Options()
-    for key in _inserted_defaults:
-        opts.delValue(PREFIX + key)
-    _inserted_defaults.clear()
-    _inserted_defaults.update(k for k in defaults if not opts.hasName(PREFIX + k))
-    return make_ksp(comm, PREFIX, defaults, A)
-
-
 def mixed_space(mesh) -> fem.FunctionSpace:
     """P1 × P1 for (c, ω_c)."""
     P1 = ufl.FiniteElement("Lagrange", mesh.ufl_cell(), 1)
@@ -130,7 +114,7 @@ class CompositionStep:
         self._map_w = _sub_map(state.V, self.W, 1)
 
         self.iterative = cfg.solver.composition == "iterative"
-        self.ksp = _make_ksp(comm, ITERATIVE if self.iterative else DIRECT, self.A)
+        self.ksp = make_ksp(comm, PREFIX, ITERATIVE if self.iterative else DIRECT, self.A)
         self._set_fieldsplit_is()
         self.refactor_its = refactor_its
         self._factored = False
@@ -216,23 +200,10 @@ class CompositionStep:
 
 # ---------------------------------------------------------------- fixed membrane (section 3.1)
 def project_omega(state, cfg) -> None:
-    """state.omega = L² projection of η(f'(φ)/ε_φ − ε_φΔφ), Δφ integrated by parts
-    (forms.energy.omega_rhs)."""
-    from femvesicle.solvers import make_ksp as _make_ksp
+    """state.omega = L² projection of η(f'(φ)/ε_φ − ε_φΔφ) (the one in femvesicle.initial)."""
+    from femvesicle.initial import set_omega
 
-    V = state.V
-    u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
-    M = fem.petsc.assemble_matrix(fem.form(u * v * ufl.dx))
-    M.assemble()
-    b = fem.petsc.assemble_vector(fem.form(E.omega_rhs(state.phi, v, cfg.interface.eps_phi) * ufl.dx))
-    b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
-    ksp = _make_ksp(state.comm, "project_", {"ksp_type": "cg", "pc_type": "jacobi",
-                                             "ksp_rtol": 1e-12, "ksp_atol": 1e-14}, M)
-    try:
-        solve(ksp, b, state.omega.vector, "projection of omega")
-    finally:
-        ksp.destroy(); M.destroy(); b.destroy()
-    state.omega.x.scatter_forward()
+    set_omega(state, cfg)
 
 
 class FixedMembraneComposition:
