@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 
 
@@ -24,9 +23,11 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    # FFCx's JIT logs compiler lines on the root logger: keep them out of the run's output.
-    logging.getLogger().setLevel(logging.WARNING)
     from mpi4py import MPI
+
+    from femvesicle.io import quiet_jit_logging
+
+    quiet_jit_logging()
 
     from femvesicle.config import ConfigError, load
     from femvesicle.io import OutputError

@@ -43,7 +43,7 @@ def inclination_deg(G: np.ndarray, dim: int) -> float:
     j = 1 if dim == 2 else 2
     sub = np.array([[G[0, 0], G[0, j]], [G[j, 0], G[j, j]]])
     w, vec = np.linalg.eigh(sub)
-    if w[1] - w[0] <= 1e-6 * (w[1] + w[0]):
+    if w[1] - w[0] <= 1e-3 * (w[1] + w[0]):  # mesh noise on a circle is ~1e-4
         return float("nan")  # isotropic in the shear plane (circle, sphere): no long axis
     v = vec[:, np.argmax(w)]
     th = math.degrees(math.atan2(v[1], v[0]))

@@ -27,8 +27,20 @@ class OutputError(RuntimeError):
     """The output folder cannot be used."""
 
 
+def quiet_jit_logging() -> None:
+    """Keep FFCx/cffi compiler chatter off the terminal. ffcx installs a root handler
+    (basicConfig) and cffi lowers the root level on every JIT build, so the
+    handler's own level is the one that holds."""
+    root = logging.getLogger()
+    if not root.handlers:
+        logging.basicConfig()
+    for h in root.handlers:
+        h.setLevel(logging.WARNING)
+
+
 def setup_logging(comm, quiet: bool = False, logfile: Path | None = None) -> logging.Logger:
     """One named logger, emitting on rank 0 only (other ranks: errors only)."""
+    quiet_jit_logging()
     logger.handlers.clear()
     logger.propagate = False
     if comm.rank != 0:

@@ -5,7 +5,9 @@ import pytest
 from mpi4py import MPI
 
 # FFCx's JIT logs every compiler call on the root logger.
-logging.getLogger().setLevel(logging.WARNING)
+from femvesicle.io import quiet_jit_logging
+
+quiet_jit_logging()
 
 
 @pytest.fixture(autouse=True)

@@ -131,3 +131,29 @@ def test_paraview_opens_time_series(tmp_path):
     assert seen["arrays"]["u"][0]["components"] == 3  # ParaView pads 2D vectors to 3
     lo, hi = seen["arrays"]["phi"][0]["range"]
     assert -1 <= lo < -0.99 and 0.99 < hi <= 1
+
+
+@pytest.mark.mpi
+def test_no_flow_run_end_to_end(shared_tmp):
+    """`femvesicle run` in no-flow mode: energy decreases, ∫φ (volume) and a_ld conserved, rows kept."""
+    cfg = config.load(overrides=FAST + ["time.t_end=0.06", "time.dt=0.01", "output.every=2",
+                                        "physics.kappa_B=0.5"])
+    res = run(cfg, out=shared_tmp / "noflow", quiet=True)
+    d = read_csv(shared_tmp / "noflow" / "diagnostics.csv")
+    assert list(d["t"]) == pytest.approx([0.0, 0.02, 0.04, 0.06])
+    assert np.all(np.diff(d["E_total"]) < 0)
+    assert np.abs(d["volume"] / d["volume"][0] - 1).max() < 1e-10
+    assert np.abs(d["a_ld"] / d["a_ld"][0] - 1).max() < 1e-9
+    assert res.state.t == pytest.approx(0.06)
+
+
+def test_fixed_membrane_run_coarsens(tmp_path):
+    cfg = config.load(overrides=FAST + ["vesicle.shape='circle'", "physics.fix_membrane=true",
+                                        "composition.init='random'", "composition.a_ld=0.3",
+                                        "physics.Pe_Gamma=1", "physics.Cn=0.12",
+                                        "time.t_end=0.004", "time.dt=0.001", "output.every=2"])
+    run(cfg, out=tmp_path / "fixed", quiet=True)
+    d = read_csv(tmp_path / "fixed" / "diagnostics.csv")
+    assert np.all(np.diff(d["E_line"]) < 0) and d["n_ld_domains"][-1] < d["n_ld_domains"][0]
+    assert np.all(d["volume"] == d["volume"][0])  # φ is held
+    assert np.abs(d["a_ld"] / d["a_ld"][0] - 1).max() < 1e-9
