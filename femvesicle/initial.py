@@ -45,8 +45,35 @@ def set_phi(state: State, cfg) -> None:
     state.phi.x.scatter_forward()
 
 
-def set_omega(state: State, cfg) -> None:
-    """ω = L² projection of η (f'(φ)/ε − εΔφ), Δφ integrated by parts (forms.energy.omega_rhs)."""
+def omega_profile(x: np.ndarray, cfg, dim: int, h: float = 1e-4) -> np.ndarray:
+    """ω = η (f'(φ)/ε − εΔφ) of the initial profile φ = tanh(−d/w), evaluated exactly:
+    Δφ = φ''(d)|∇d|² + φ'(d)Δd with |∇d| = 1 and Δd (the level set's total curvature)
+    by central differences of the exact distance.  For the equilibrium profile the
+    first two terms cancel and ω = −ηεφ'(d)Δd."""
+    v, eps = cfg.vesicle, cfg.interface.eps_phi
+    w = SQRT2 * eps if v.profile == "equilibrium" else 2 * SQRT2 * eps
+    d = geometry.signed_distance(x, v, dim)
+    lap = np.zeros_like(d)
+    for k in range(dim):
+        e = np.zeros((x.shape[0], 1))
+        e[k] = h
+        lap += geometry.signed_distance(x + e, v, dim) + geometry.signed_distance(x - e, v, dim) - 2 * d
+    lap = np.clip(lap / h**2, -1 / eps, 1 / eps)  # the medial axis is a kink; φ' ≈ 0 there
+    phi = np.tanh(-d / w)
+    dphi = -(1 - phi**2) / w  # dφ/dd
+    d2phi = -2 * phi * (1 - phi**2) / w**2  # d²φ/dd²
+    return ETA * ((phi**3 - phi) / eps - eps * (d2phi + dphi * lap))
+
+
+def set_omega(state: State, cfg, method: str = "profile") -> None:
+    """Initial ω: ``"profile"`` evaluates ω of the analytic profile (omega_profile);
+    ``"projection"`` is the L² projection of η(f'(φ_h)/ε − εΔφ_h) of the interpolated
+    φ_h, Δφ integrated by parts — on unstructured P1 meshes its L² norm does not
+    converge (docs/choices.md), so it is not the default."""
+    if method == "profile":
+        state.omega.interpolate(lambda x: omega_profile(x, cfg, state.dim))
+        state.omega.x.scatter_forward()
+        return
     v = ufl.TestFunction(state.V)
     solve_mass(omega_rhs(state.phi, v, cfg.interface.eps_phi, ETA), state.V, state.omega, "projection of omega")
 

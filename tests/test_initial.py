@@ -227,3 +227,18 @@ def test_random_c_membrane_fraction():
                      "mesh.h_membrane=0.025", "composition.seed=3"])
     # ~2000 membrane vertices weighted by ζ: a few percent sampling error
     assert r["a_ld"] == pytest.approx(0.7, abs=0.05)
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("R", [1.0, 0.5])
+def test_initial_bending_energy_circle(R):
+    """E_bend_sharp at t = 0 (ω of the analytic profile) is πκ/R: the normalization 1/η holds."""
+    cfg, st, r = setup(["vesicle.shape='circle'", f"vesicle.radius={R}", "mesh.h_membrane=0.0125"])
+    assert r["E_bend_sharp"] == pytest.approx(math.pi / R, rel=5e-3)
+    # and ω's analytic profile agrees with the (noisier) projection in the mean
+    from femvesicle.initial import set_omega
+    from femvesicle.state import integrate
+    import ufl
+    before = integrate(st.comm, st.omega * ufl.dx)
+    set_omega(st, cfg, method="projection")
+    assert integrate(st.comm, st.omega * ufl.dx) == pytest.approx(before, rel=2e-2)
