@@ -9,7 +9,7 @@ def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="femvesicle", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run", help="run a configuration (no CONFIG: the built-in default)")
-    r.add_argument("config", nargs="?", help="TOML configuration file")
+    r.add_argument("config", nargs="?", help="TOML configuration file (default: the built-in femvesicle/configs/default.toml)")
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override one key (repeatable); VALUE is read as TOML")
     r.add_argument("--out", help="run folder (default runs/run-<time>)")
@@ -36,7 +36,10 @@ def main(argv: list[str] | None = None) -> int:
 
     comm = MPI.COMM_WORLD
     try:
-        cfg = load(args.config, args.overrides)
+        from femvesicle.config import DEFAULT_RUN
+
+        path = args.config if args.config is not None or args.cmd == "config" else DEFAULT_RUN
+        cfg = load(path, args.overrides)
         if args.cmd == "config":
             if comm.rank == 0:
                 print(cfg.to_toml())

@@ -328,6 +328,9 @@ def parse_override(text: str) -> tuple[str, str, Any]:
     return sec, key, value
 
 
+DEFAULT_RUN = Path(__file__).with_name("configs") / "default.toml"
+
+
 def load(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
     """Load a TOML config (None: the built-in default) and apply ``section.key=value`` overrides."""
     d: dict[str, dict[str, Any]] = {}
