@@ -61,21 +61,21 @@ ITERATIVE = {
 
 PREFIX = "composition_"
 
-def mixed_space(mesh) -> fem.FunctionSpace:
-    """P1 × P1 for (c, ω_c)."""
-    P1 = ufl.FiniteElement("Lagrange", mesh.ufl_cell(), 1)
-    return fem.FunctionSpace(mesh, ufl.MixedElement([P1, P1]))
+def mixed_space(mesh, degree: int = 1) -> fem.FunctionSpace:
+    """Pk × Pk for (c, ω_c), k = degree (the State's ``V``)."""
+    Pk = ufl.FiniteElement("Lagrange", mesh.ufl_cell(), degree)
+    return fem.FunctionSpace(mesh, ufl.MixedElement([Pk, Pk]))
 
 
 def _sub_map(V: fem.FunctionSpace, W: fem.FunctionSpace, i: int) -> np.ndarray:
-    """Index array m with W-function.x.array[m] = the P1 values of sub-space i in V's local dof order."""
+    """Index array m with W-function.x.array[m] = the values of sub-space i in V's local dof order."""
     nV = V.dofmap.index_map.size_local + V.dofmap.index_map.num_ghosts
     cV = V.dofmap.list.array
     cW = W.sub(i).dofmap.list.array
     assert cV.size == cW.size
     m = np.full(nV, -1, dtype=np.int64)
     m[cV] = cW
-    assert (m >= 0).all(), "P1 sub-space and V do not cover the same dofs"
+    assert (m >= 0).all(), "sub-space and V do not cover the same dofs"
     return m
 
 
@@ -90,7 +90,7 @@ class CompositionStep:
     ∫ζ_φ c is conserved exactly.
     """
 
-    W: fem.FunctionSpace  # P1 × P1 (c, ω_c)
+    W: fem.FunctionSpace  # V × V (c, ω_c), P1 or P2
     phi_n: fem.Function  # φⁿ: state.phi at the end of the previous step
     dt: fem.Constant  # Δt of the current step
     delta: fem.Constant  # ζ regularization interface.delta_zeta
@@ -99,13 +99,14 @@ class CompositionStep:
         self.state, self.cfg = state, cfg
         mesh, comm = state.mesh, state.comm
         i = cfg.interface
-        self.W = mixed_space(mesh)
+        self.W = mixed_space(mesh, state.degree)
         self.phi_n = fem.Function(state.V, name="phi_n")
         self.phi_n.x.array[:] = state.phi.x.array
         self.dt = fem.Constant(mesh, PETSc.ScalarType(cfg.time.dt))
         self.delta = fem.Constant(mesh, PETSc.ScalarType(i.delta_zeta))
         a, L = composition_forms(self.W, state.c, state.phi, self.phi_n, state.omega, state.u,
-                                 cfg.physics, i.eps_phi, i.eps_c, self.dt, self.delta)
+                                 cfg.physics, i.eps_phi, i.eps_c, self.dt, self.delta,
+                                 degree=state.degree)
         self.a, self.L = fem.form(a), fem.form(L)
         self.A = fem.petsc.create_matrix(self.a)
         self.b = fem.petsc.create_vector(self.L)

@@ -2,7 +2,7 @@
 
 Sections and keys (defaults follow ../shared/MODEL.md, case V2, unless noted)::
 
-    [mesh]        dim, half_lengths, h_membrane, h_bulk, band_width, refine
+    [mesh]        dim, half_lengths, h_membrane, h_bulk, band_width, refine, degree
     [vesicle]     shape, radius, axes, center, angle_deg, profile
     [composition] init, a_ld, seed, caps, n_domains
     [physics]     Re, Ca, Pe, Pe_Gamma, Cn, Cs, kappa_B, sigma_S, M_s, xi, gamma,
@@ -39,6 +39,7 @@ class MeshConfig:
     h_bulk: float = 0.25  # cell size far from the membrane
     band_width: float | None = None  # half-width of the refined band; default 6 eps_phi
     refine: str = "band"  # "band" (refined shell) or "uniform" (h_membrane everywhere)
+    degree: int = 1  # Lagrange degree of the scalar phase-field fields (phi, omega, g, c, omega_c, lam)
 
 
 @dataclass(frozen=True)
@@ -258,6 +259,7 @@ def validate(cfg: Config) -> None:
     _check(m.h_membrane > 0, f"mesh.h_membrane = {m.h_membrane} must be > 0")
     _check(m.h_bulk >= m.h_membrane, f"mesh.h_bulk = {m.h_bulk} must be >= mesh.h_membrane = {m.h_membrane}")
     _check(m.band_width > 0, f"mesh.band_width = {m.band_width} must be > 0")
+    _check(m.degree in (1, 2), f"mesh.degree = {m.degree} must be 1 or 2")
     _check(m.h_membrane <= 2 * i.eps_phi,
            f"mesh.h_membrane = {m.h_membrane} must be <= 2 * interface.eps_phi = {2 * i.eps_phi} to resolve the membrane")
 

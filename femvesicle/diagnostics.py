@@ -13,7 +13,8 @@ same terms the split steps differentiate, so what is plotted is what is modelled
   E_total their sum; E_bend_sharp = ∫κ(c)ω²/(2ε_φ η) (Helfrich units: 8πκ for
   a sphere);
 - n_ld_domains, n_lo_domains: connected components of c > 0 / c < 0 among the
-  mesh vertices on the membrane (|φ| < band), gathered on rank 0.
+  nodes of V (P1: mesh vertices; P2: vertices and edge midpoints) on the membrane
+  (|φ| < band), gathered on rank 0.
 """
 from __future__ import annotations
 
@@ -55,9 +56,10 @@ def inclination_deg(G: np.ndarray, dim: int) -> float:
 
 
 def count_domains(state, sign: int, band: float = 0.8, min_size: int = 1) -> int:
-    """Number of connected components of {sign·c > 0} among mesh vertices with |φ| < band.
+    """Number of connected components of {sign·c > 0} among the nodes with |φ| < band.
 
-    Vertices are P1 dofs; two are joined when they share a cell. Each rank sends
+    Nodes are the dofs of the State's V: the mesh vertices for P1; vertices and edge
+    midpoints for P2 (``mesh.degree = 2``). Two are joined when they share a cell. Each rank sends
     its owned qualifying dofs and the qualifying edges of its cells (global
     numbering) to rank 0, which labels the graph; the count is broadcast.
     """

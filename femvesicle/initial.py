@@ -9,7 +9,8 @@ c (``composition.init``):
 - ``uniform``: c ≡ 2 a_ld − 1.
 - ``random``: each mesh vertex independently +1 with probability a_ld, else −1
   (MODEL.md V1). The numbers are drawn over the mesh's *input* node numbering,
-  so the field is identical for any number of MPI ranks.
+  so the field is identical for any number of MPI ranks. With ``mesh.degree = 2``
+  the P2 field is the interpolant of that P1 vertex field (``random_c``).
 - ``caps``: c = tanh((x₁ − x*)/(√2 ε_c)) (one l_d cap at the +x tip) or
   tanh((|x₁| − x*)/(√2 ε_c)) (caps at both tips), x₁ the body-frame long-axis
   coordinate, x* found by bisection so that ∫ζ_φ (1+c)/2 / ∫ζ_φ = a_ld.
@@ -93,11 +94,25 @@ def dof_input_indices(V: fem.FunctionSpace) -> np.ndarray:
 
 
 def random_c(V: fem.FunctionSpace, a_ld: float, seed: int) -> np.ndarray:
-    """±1 per vertex, +1 with probability a_ld; identical for any number of ranks."""
-    idx = dof_input_indices(V)
+    """±1 per mesh vertex, +1 with probability a_ld; identical for any number of ranks.
+
+    The numbers are drawn per mesh input node (``dof_input_indices`` of P1).  For a
+    P2 space V the vertex field is interpolated: the P2 field *is* the P1 field
+    (vertex dofs ±1, edge-midpoint dofs the mean of their two vertices, 0 on an
+    edge joining l_o and l_d), so it stays in [−1, 1] and is rank-independent
+    too.  Returns the values of V's local (owned and ghost) dofs."""
+    degree = V.ufl_element().degree()
+    V1 = V if degree == 1 else fem.FunctionSpace(V.mesh, ("Lagrange", 1))
+    idx = dof_input_indices(V1)
     n_global = V.mesh.comm.allreduce(int(idx.max()) + 1 if idx.size else 0, op=_max())
     draws = np.random.default_rng(seed).random(n_global)
-    return np.where(draws[idx] < a_ld, 1.0, -1.0)
+    vals = np.where(draws[idx] < a_ld, 1.0, -1.0)
+    if degree == 1:
+        return vals
+    c1, c = fem.Function(V1), fem.Function(V)
+    c1.x.array[:] = vals
+    c.interpolate(c1)
+    return np.rint(c.x.array)  # exactly −1, 0, +1 (the interpolation leaves round-off)
 
 
 def _max():
@@ -195,8 +210,9 @@ def set_c(state: State, cfg) -> None:
 
 
 def initial_state(mesh, facet_tags, cfg) -> State:
-    """State at t = 0: φ, ω (projection), c, S₀ = ∫ζ_φ; velocity and the rest zero."""
-    state = State.on_mesh(mesh, facet_tags)
+    """State at t = 0 with fields of degree ``cfg.mesh.degree``: φ, ω (analytic
+    profile, ``set_omega``), c, S₀ = ∫ζ_φ; velocity and the rest zero."""
+    state = State.on_mesh(mesh, facet_tags, degree=cfg.mesh.degree)
     set_phi(state, cfg)
     set_omega(state, cfg)
     set_c(state, cfg)

@@ -1,4 +1,4 @@
-"""Run folder: resolved config, fields.xdmf (P1, ParaView), diagnostics.csv, run.log.
+"""Run folder: resolved config, fields.xdmf (P1 vertex values, ParaView), diagnostics.csv, run.log.
 
 The folder is checked (writable, not holding an earlier run unless overwrite)
 on rank 0 before anything is written, and the verdict is broadcast so all ranks
@@ -106,6 +106,8 @@ class RunWriter:
             self._xdmf.write_mesh(mesh)
             self._Vu1 = fem.VectorFunctionSpace(mesh, ("Lagrange", 1))
             self._u1 = fem.Function(self._Vu1, name="u")
+            self._V1 = None  # P1 scalar space for P2 fields, made on the first write
+            self._p1 = {}  # name -> P1 output function
 
     def write_row(self, row: dict) -> None:
         if self.comm.rank == 0:
@@ -113,14 +115,27 @@ class RunWriter:
             self._csv_file.flush()
             os.fsync(self._csv_file.fileno())
 
+    def _as_p1(self, name: str, f: fem.Function) -> fem.Function:
+        """f itself if it is P1, else its P1 interpolant (vertex values) under the same name."""
+        if f.function_space.ufl_element().degree() == 1:
+            return f
+        if self._V1 is None:
+            self._V1 = fem.FunctionSpace(f.function_space.mesh, ("Lagrange", 1))
+        out = self._p1.get(name)
+        if out is None:
+            out = self._p1[name] = fem.Function(self._V1, name=name)
+        out.interpolate(f)
+        return out
+
     def write_fields(self, state) -> None:
-        """Write the P1 fields (u interpolated P2 → P1: XDMF keeps only vertex values)."""
+        """Write the fields as P1 (XDMF keeps only vertex values): P1 fields as they are,
+        P2 scalars (``mesh.degree = 2``) and u interpolated P2 → P1."""
         if self._xdmf is None:
             return
         if not state.all_finite():
             raise FloatingPointError("refusing to write non-finite fields")
-        for f in state.scalar_fields().values():
-            self._xdmf.write_function(f, state.t)
+        for name, f in state.scalar_fields().items():
+            self._xdmf.write_function(self._as_p1(name, f), state.t)
         self._u1.interpolate(state.u)
         self._xdmf.write_function(self._u1, state.t)
 

@@ -18,7 +18,8 @@ from petsc4py import PETSc
 
 import dolfinx.fem.petsc  # noqa: F401  (fem.petsc)
 from femvesicle.forms import energy as E
-from femvesicle.forms.membrane import area_tension, b_expression, membrane_form, mixed_element
+from femvesicle.forms.membrane import (area_tension, b_expression, membrane_form, mixed_element,
+                                       quadrature_degree)
 from femvesicle.solvers import DIRECT, SolverError, make_ksp, solve
 
 log = logging.getLogger("femvesicle")
@@ -47,7 +48,7 @@ DT_STABLE = {2: 10.0, 3: 10.0}
 
 
 class _Projector:
-    """L² projection onto P1 of ``rhs(v)`` (∫ out·v = ∫ rhs(v)), matrix and KSP built once."""
+    """L² projection onto V (the State's P1 or P2 space) of ``rhs(v)`` (∫ out·v = ∫ rhs(v)), matrix and KSP built once."""
 
     def __init__(self, V, rhs, prefix: str):
         u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
@@ -74,7 +75,7 @@ class _Projector:
             obj.destroy()
 
 
-def _sub_to_P1(W, V) -> list[np.ndarray]:
+def _sub_to_V(W, V) -> list[np.ndarray]:
     """For each sub-space of W, the W-dof index of every (owned and ghost) V dof."""
     n = V.dofmap.index_map.size_local + V.dofmap.index_map.num_ghosts
     maps = []
@@ -168,16 +169,17 @@ class MembraneStep:
         p, i = cfg.physics, cfg.interface
         mesh, comm = state.mesh, state.comm
         eps = i.eps_phi
-        self.W = fem.FunctionSpace(mesh, mixed_element(mesh))
+        self.W = fem.FunctionSpace(mesh, mixed_element(mesh, state.degree))  # V × V × V
         self.w = fem.Function(self.W)  # work solution: copied to the State only when finite
-        self._maps = _sub_to_P1(self.W, state.V)
+        self._maps = _sub_to_V(self.W, state.V)
         self.dt = fem.Constant(mesh, PETSc.ScalarType(cfg.time.dt))  # Δt
         self.tau = fem.Constant(mesh, PETSc.ScalarType(0.0))  # τⁿ = M_s (S(φⁿ) − S₀)/S₀
-        # b̃ⁿ as a P1 function, so that ∇b̃ⁿ exists (it contains |∇cⁿ|²)
+        # b̃ⁿ as a function of V, so that ∇b̃ⁿ exists (it contains |∇cⁿ|²)
         self._b = _Projector(state.V, lambda v: b_expression(state.c, state.omega_c, p, i.eps_c) * v,
                              "membrane_b_")
         self._S = fem.form(E.zeta(state.phi, eps) * ufl.dx(domain=mesh))
-        a, L = membrane_form(self.W, state.phi, state.c, state.u, self._b.out, self.tau, self.dt, p, eps)
+        a, L = membrane_form(self.W, state.phi, state.c, state.u, self._b.out, self.tau, self.dt, p, eps,
+                             qdeg=quadrature_degree(state.degree))
         self._a, self._L = fem.form(a), fem.form(L)
         self.A = fem.petsc.create_matrix(self._a)
         self.rhs = fem.petsc.create_vector(self._L)

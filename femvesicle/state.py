@@ -3,6 +3,10 @@
 A State is the only thing the split steps share.  It can be rebuilt on a new
 mesh (re-adaptation) or from a checkpoint: the steps take a State and build
 their forms from its functions, so after a rebuild the steps are rebuilt too.
+
+Spaces: ``V`` is the scalar phase-field space, P1 or P2 (``mesh.degree``), for
+φ, ω, g, c, ω_c and λ; ``Vp`` is P1 for the pressure p (Taylor–Hood with the P2
+velocity space ``Vu``).  With degree 1, ``Vp`` is the same object as ``V``.
 """
 from __future__ import annotations
 
@@ -17,11 +21,15 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 
+#: The scalar fields on ``State.V`` (P1 or P2, ``mesh.degree``); the pressure p is on ``State.Vp`` (P1).
+PHASE_FIELDS = ("phi", "omega", "g", "c", "omega_c", "lam")
+
+
 @dataclass
 class State:
     mesh: dolfinx.mesh.Mesh
     facet_tags: dolfinx.mesh.MeshTags | None
-    V: fem.FunctionSpace  # P1 scalar: phi, omega, g, c, omega_c, lam, p
+    V: fem.FunctionSpace  # scalar P1 or P2 (mesh.degree): phi, omega, g, c, omega_c, lam
     Vu: fem.FunctionSpace  # P2 vector: u (Taylor-Hood with P1 pressure)
     phi: fem.Function  # membrane phase field, +1 inside
     omega: fem.Function  # phase-field mean curvature
@@ -29,24 +37,36 @@ class State:
     c: fem.Function  # composition, +1 = l_d
     omega_c: fem.Function  # chemical potential of c
     u: fem.Function  # velocity
-    p: fem.Function  # pressure
+    p: fem.Function  # pressure, on Vp (P1)
     lam: fem.Function  # local inextensibility multiplier
+    Vp: fem.FunctionSpace | None = None  # P1 scalar: p (the same object as V when degree = 1)
     t: float = 0.0
     step: int = 0
     S0: float = float("nan")  # membrane area at t = 0 (area penalty reference)
     extras: dict = field(default_factory=dict)
 
+    def __post_init__(self):
+        if self.Vp is None:
+            self.Vp = self.p.function_space
+
     @classmethod
-    def on_mesh(cls, mesh, facet_tags=None) -> "State":
-        """All fields zero on ``mesh``."""
-        V = fem.FunctionSpace(mesh, ("Lagrange", 1))
+    def on_mesh(cls, mesh, facet_tags=None, degree: int = 1) -> "State":
+        """All fields zero on ``mesh``: phi, omega, g, c, omega_c, lam in P``degree``
+        (``V``), p in P1 (``Vp``, which *is* ``V`` for degree 1), u in P2 vector (``Vu``)."""
+        if degree not in (1, 2):
+            raise ValueError(f"State.on_mesh: degree = {degree} must be 1 or 2")
+        V = fem.FunctionSpace(mesh, ("Lagrange", degree))
+        Vp = V if degree == 1 else fem.FunctionSpace(mesh, ("Lagrange", 1))
         Vu = fem.VectorFunctionSpace(mesh, ("Lagrange", 2))
-        names = ("phi", "omega", "g", "c", "omega_c", "p", "lam")
-        fs = {}
-        for n in names:
-            fs[n] = fem.Function(V, name=n)
+        fs = {n: fem.Function(V, name=n) for n in PHASE_FIELDS}
+        p = fem.Function(Vp, name="p")
         u = fem.Function(Vu, name="u")
-        return cls(mesh=mesh, facet_tags=facet_tags, V=V, Vu=Vu, u=u, **fs)
+        return cls(mesh=mesh, facet_tags=facet_tags, V=V, Vu=Vu, Vp=Vp, u=u, p=p, **fs)
+
+    @property
+    def degree(self) -> int:
+        """Lagrange degree of V (the phase-field fields)."""
+        return self.V.ufl_element().degree()
 
     @property
     def comm(self):
@@ -57,6 +77,7 @@ class State:
         return self.mesh.geometry.dim
 
     def scalar_fields(self) -> dict[str, fem.Function]:
+        """Every scalar field by name; p is on Vp, the others on V."""
         return {n: getattr(self, n) for n in ("phi", "omega", "g", "c", "omega_c", "p", "lam")}
 
     def all_finite(self) -> bool:

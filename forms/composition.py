@@ -1,7 +1,7 @@
 """Weak form of Step 2, the composition step (MODEL.md "The split-step scheme").
 
 Diffuse-domain surface Cahn–Hilliard, one linear system in (c, ω_c)ⁿ⁺¹ on
-P1 × P1, with ζ = ζ_φ(φⁿ⁺¹) (φⁿ⁺¹ from Step 1, or the fixed φ), ζⁿ = ζ_φ(φⁿ)::
+Pk × Pk (k = ``mesh.degree``, 1 or 2), with ζ = ζ_φ(φⁿ⁺¹) (φⁿ⁺¹ from Step 1, or the fixed φ), ζⁿ = ζ_φ(φⁿ)::
 
     (ζⁿ⁺¹ cⁿ⁺¹ − ζⁿ cⁿ)/Δt + ∇·(ζⁿ cⁿ uⁿ) = (1/Pe_Γ) ∇·( ζⁿ⁺¹ m(cⁿ) ∇ω_cⁿ⁺¹ )
 
@@ -41,13 +41,22 @@ import ufl
 
 from femvesicle.forms.energy import ETA, dkappa, dsigma, fprime, fsecond, mobility, zeta
 
-#: Quadrature of the time derivative: ζ_φ(φ) c q is a polynomial of degree 6 for
-#: P1 φ, c, q (f(φ) is quartic), so degree 6 integrates it exactly and the
-#: conserved discrete quantity is the exact ∫ζ_φ c.
+#: Quadrature of the time derivative: ζ_φ(φ) c q is a polynomial of degree 6k for
+#: Pk φ, c, q (f(φ) is quartic), so degree 6k integrates it exactly and the
+#: conserved discrete quantity is the exact ∫ζ_φ c.  These are the P1 values.
 QUADRATURE_DEGREE_TIME = 6
-#: Quadrature of every other term.  UFL's estimate is 8 (ζ m(cⁿ) is of degree 8),
+#: Quadrature of every other term (P1).  UFL's estimate is 8 (ζ m(cⁿ) is of degree 8),
 #: which costs twice the assembly time in 3D for no visible change of the solution.
 QUADRATURE_DEGREE = 4
+
+
+def quadrature_degrees(degree: int = 1) -> tuple[int, int]:
+    """(time-derivative, other terms) quadrature degrees for Pk fields: (6k, 2k + 2).
+
+    6k keeps the time derivative exact (so ∫ζ_φ c is conserved as an exact
+    integral); 2k + 2 integrates every product of two Pk fields with the gradients
+    of two more exactly and is (6, 4) → (12, 6) from P1 to P2."""
+    return 6 * degree, 2 * degree + 2
 
 
 def time_derivative(zeta_new, zeta_old, c, c_old, q, dt):
@@ -90,12 +99,14 @@ def surface_coupling(zeta_new, v, Cs, sigma_S):
     return Cs * dsigma(sigma_S) * zeta_new * v
 
 
-def composition_forms(W, c_old, phi_new, phi_old, omega, u, p, eps_phi, eps_c, dt, delta):
-    """(a, L) of Step 2 on the mixed space W = P1 × P1 (c, ω_c).
+def composition_forms(W, c_old, phi_new, phi_old, omega, u, p, eps_phi, eps_c, dt, delta,
+                      degree: int = 1):
+    """(a, L) of Step 2 on the mixed space W = Pk × Pk (c, ω_c), k = degree.
 
     c_old = cⁿ, phi_new = φⁿ⁺¹, phi_old = φⁿ, omega = ωⁿ⁺¹, u = uⁿ;
     p: PhysicsConfig (Pe_Gamma, Cn, Ca, Cs, kappa_B, sigma_S); dt, delta:
-    fem.Constant (or numbers).  Rows: first the c-equation (test q), then the
+    fem.Constant (or numbers); degree: k, which sets the quadrature
+    (``quadrature_degrees``).  Rows: first the c-equation (test q), then the
     ω_c-equation (test v), written as a(·) = L(·)::
 
         ∫ ζⁿ⁺¹ c q/Δt + (1/Pe_Γ)(ζⁿ⁺¹m(cⁿ)+δ)∇ω_c·∇q
@@ -108,8 +119,9 @@ def composition_forms(W, c_old, phi_new, phi_old, omega, u, p, eps_phi, eps_c, d
     q, v = ufl.TestFunctions(W)
     z1 = zeta(phi_new, eps_phi)
     z0 = zeta(phi_old, eps_phi)
-    dx = ufl.dx(domain=W.mesh, metadata={"quadrature_degree": QUADRATURE_DEGREE})
-    dx_t = ufl.dx(domain=W.mesh, metadata={"quadrature_degree": QUADRATURE_DEGREE_TIME})
+    q_t, q_other = quadrature_degrees(degree)
+    dx = ufl.dx(domain=W.mesh, metadata={"quadrature_degree": q_other})
+    dx_t = ufl.dx(domain=W.mesh, metadata={"quadrature_degree": q_t})
 
     a_t, L_t = time_derivative(z1, z0, c, c_old, q, dt)
     a_lt, L_lt = line_tension(z1, c, c_old, v, p.Cn, eps_c, delta)
@@ -121,5 +133,5 @@ def composition_forms(W, c_old, phi_new, phi_old, omega, u, p, eps_phi, eps_c, d
     return a, L
 
 
-__all__ = ["composition_forms", "time_derivative", "advection", "diffusion", "chemical_potential_mass",
+__all__ = ["composition_forms", "quadrature_degrees", "time_derivative", "advection", "diffusion", "chemical_potential_mass",
            "line_tension", "bending_coupling", "surface_coupling"]

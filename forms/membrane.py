@@ -1,6 +1,6 @@
 """Step 1 of the split-step scheme: the membrane (φ, ω, g)ⁿ⁺¹ (MODEL.md, "Step 1").
 
-One linear system on P1 × P1 × P1, with f' and f'' linearized about φⁿ by a
+One linear system on Pk × Pk × Pk (k = ``mesh.degree``, 1 or 2), with f' and f'' linearized about φⁿ by a
 first-order Taylor expansion, and everything that depends on c, ω_c, u and on
 the area S taken at tⁿ:
 
@@ -13,9 +13,9 @@ the area S taken at tⁿ:
 
     bⁿ = b̃ⁿ + τⁿ,   b̃ⁿ = −ω_cⁿ cⁿ + Cn ζ_c(cⁿ) + Cs σ(cⁿ),   τⁿ = M_s (S(φⁿ) − S₀)/S₀,
 
-b̃ⁿ contains |∇cⁿ|² (in ζ_c), so it is L²-projected to P1 (``b_expression``)
+b̃ⁿ contains |∇cⁿ|² (in ζ_c), so it is L²-projected to Pk (``b_expression``)
 before ∇bⁿ = ∇b̃ⁿ is taken; τⁿ is a ``fem.Constant`` (the constant is exact in
-P1, so b̃ₕ + τ is the projection of bⁿ).  Δt is a ``fem.Constant`` too: the
+Pk, so b̃ₕ + τ is the projection of bⁿ).  Δt is a ``fem.Constant`` too: the
 forms compile once and only the constants and coefficients change per step.
 
 Weak form, tests (v, q, r) for the (φ, ω, g) rows, no-flux natural BCs
@@ -37,10 +37,19 @@ import ufl
 from femvesicle.forms.energy import ETA, fprime, fsecond, kappa, mobility, sigma, zeta
 
 
-def mixed_element(mesh) -> ufl.MixedElement:
-    """P1 × P1 × P1 for (φ, ω, g)."""
-    P1 = ufl.FiniteElement("Lagrange", mesh.ufl_cell(), 1)
-    return ufl.MixedElement([P1, P1, P1])
+def mixed_element(mesh, degree: int = 1) -> ufl.MixedElement:
+    """Pk × Pk × Pk for (φ, ω, g), k = degree (the State's ``V``)."""
+    Pk = ufl.FiniteElement("Lagrange", mesh.ufl_cell(), degree)
+    return ufl.MixedElement([Pk, Pk, Pk])
+
+
+def quadrature_degree(degree: int) -> int | None:
+    """Quadrature of the membrane forms: UFL's estimate for P1 (as before); for P2, 4k = 8.
+
+    UFL estimates 10 for P2 (m(φⁿ)∇g·∇v is of degree 4k + 2k − 2): degree 8 is
+    exact for every mass-type term with one nonlinear coefficient of degree 2k
+    and under-integrates only the quartic mobility and f''(φⁿ)·κ products."""
+    return None if degree == 1 else 4 * degree
 
 
 def b_expression(c, omega_c, p, eps_c):
@@ -55,24 +64,25 @@ def area_tension(S, S0, M_s):
     return M_s * (S - S0) / S0
 
 
-def membrane_form(W, phi_n, c_n, u_n, b_n, tau, dt, p, eps, eta=ETA):
-    """Bilinear and linear forms (a, L) of Step 1 on the mixed space W = P1³.
+def membrane_form(W, phi_n, c_n, u_n, b_n, tau, dt, p, eps, eta=ETA, qdeg: int | None = None):
+    """Bilinear and linear forms (a, L) of Step 1 on the mixed space W = Pk³.
 
     Args:
         W: mixed space (φ, ω, g).
-        phi_n, c_n: φⁿ, cⁿ (P1 functions).
+        phi_n, c_n: φⁿ, cⁿ (Pk functions).
         u_n: uⁿ (vector function; zero in no-flow runs).
-        b_n: b̃ⁿ projected to P1 (see ``b_expression``).
+        b_n: b̃ⁿ projected to Pk (see ``b_expression``).
         tau: τⁿ = M_s (S(φⁿ) − S₀)/S₀ as a fem.Constant.
         dt: Δt as a fem.Constant.
         p: PhysicsConfig (Pe, Ca, κ_B).
         eps: ε_φ.
+        qdeg: quadrature degree (None: UFL's estimate; see ``quadrature_degree``).
 
     Returns (a, L) as UFL forms; see the module docstring for the equations.
     """
     phi, om, g = ufl.TrialFunctions(W)
     v, q, r = ufl.TestFunctions(W)
-    dx = ufl.dx(domain=W.mesh)
+    dx = ufl.dx(domain=W.mesh, metadata={} if qdeg is None else {"quadrature_degree": qdeg})
     grad, inner = ufl.grad, ufl.inner
 
     m = mobility(phi_n)
