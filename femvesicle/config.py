@@ -75,7 +75,9 @@ class PhysicsConfig:
     xi: float = 1.0  # not given in the paper: docs/choices.md
     gamma: float = 1.0
     mu_ratio: float = 1.0  # mu_in / mu_out
-    flow: str = "none"  # none, shear
+    flow: str = "none"  # none (u ≡ 0, no fluid solve), quiescent (fluid solved, walls at rest), shear
+    boundary: str = "box_shear"  # box_shear (shear on the whole box boundary) or walls_periodic (paper)
+    inextensibility: bool = True  # solve Step 4 for λ (false: λ ≡ 0, for comparison)
     fix_membrane: bool = False
 
 
@@ -102,6 +104,7 @@ class OutputConfig:
 class SolverConfig:
     membrane: str = "direct"  # direct (MUMPS) or iterative
     composition: str = "direct"
+    pressure_update: str = "incremental"  # the paper's p += p~, or "rotational" (docs/fluid.md)
 
 
 @dataclass(frozen=True)
@@ -138,7 +141,9 @@ CHOICES = {
     ("vesicle", "shape"): ("circle", "ellipse", "sphere", "ellipsoid"),
     ("vesicle", "profile"): ("equilibrium", "paper"),
     ("composition", "init"): ("uniform", "random", "caps", "domains"),
-    ("physics", "flow"): ("none", "shear"),
+    ("physics", "flow"): ("none", "quiescent", "shear"),
+    ("physics", "boundary"): ("box_shear", "walls_periodic"),
+    ("solver", "pressure_update"): ("incremental", "rotational"),
     ("solver", "membrane"): ("direct", "iterative"),
     ("solver", "composition"): ("direct", "iterative"),
 }

@@ -209,6 +209,16 @@ def set_c(state: State, cfg) -> None:
     state.c.x.scatter_forward()
 
 
+def set_u(state: State, cfg) -> None:
+    """u at t = 0: the undisturbed linear shear (γy, 0) / (γz, 0, 0) when
+    physics.flow = "shear", else rest."""
+    state.u.x.array[:] = 0.0
+    if cfg.physics.flow == "shear":
+        j, g = state.dim - 1, cfg.physics.gamma
+        state.u.interpolate(lambda x: np.vstack([g * x[j]] + [np.zeros_like(x[0])] * (state.dim - 1)))
+    state.u.x.scatter_forward()
+
+
 def initial_state(mesh, facet_tags, cfg) -> State:
     """State at t = 0 with fields of degree ``cfg.mesh.degree``: φ, ω (analytic
     profile, ``set_omega``), c, S₀ = ∫ζ_φ; velocity and the rest zero."""
@@ -216,6 +226,7 @@ def initial_state(mesh, facet_tags, cfg) -> State:
     set_phi(state, cfg)
     set_omega(state, cfg)
     set_c(state, cfg)
+    set_u(state, cfg)
     state.S0 = integrate(state.comm, zeta(state.phi, cfg.interface.eps_phi) * ufl.dx)
     return state
 

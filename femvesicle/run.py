@@ -7,7 +7,8 @@ Modes (chosen from the config, stated in the log):
 - ``time.t_end = 0``: set up the vesicle and write its diagnostics and fields;
 - ``physics.fix_membrane = true``: composition only, φ held, u ≡ 0 (section 3.1);
 - ``physics.flow = "none"``: membrane and composition steps with u ≡ 0;
-- ``physics.flow = "shear"``: the coupled stepper (fluid steps, issue 5).
+- ``physics.flow = "shear"`` or ``"quiescent"``: the coupled stepper (Steps 1–4),
+  walls moving at ±γH or at rest.
 """
 from __future__ import annotations
 
@@ -26,10 +27,6 @@ from femvesicle.progress import Progress
 from femvesicle.solvers import SolverError
 
 
-class ModeError(_config.ConfigError):
-    """The configuration asks for a run mode femvesicle cannot do (yet)."""
-
-
 def run_mode(cfg) -> str:
     if cfg.time.t_end == 0:
         return "setup"
@@ -37,18 +34,14 @@ def run_mode(cfg) -> str:
         return "fixed-membrane"
     if cfg.physics.flow == "none":
         return "no-flow"
-    return "shear"
+    return "coupled"
 
 
 def make_stepper(state, cfg):
     """The object whose ``advance(dt)`` moves the state one step in this run mode."""
-    mode = run_mode(cfg)
-    if mode == "shear":
-        raise ModeError("config: physics.flow = 'shear' needs the fluid and coupled steps, "
-                        "which are not in this version; use physics.flow = 'none' or fix_membrane = true")
     from femvesicle.stepper import make as make_steps
 
-    return make_steps(state, cfg, mode)
+    return make_steps(state, cfg, run_mode(cfg))
 
 
 def default_out() -> Path:
@@ -66,8 +59,6 @@ def run(cfg=None, out: str | Path | None = None, quiet: bool = False, overwrite:
         comm=MPI.COMM_WORLD) -> RunResult:
     """Run one configuration (default: the built-in one) into the folder ``out``."""
     cfg = cfg if cfg is not None else _config.load()
-    if run_mode(cfg) == "shear":
-        make_stepper(None, cfg)  # refuse before anything is written
     out = Path(out) if out is not None else Path(comm.bcast(str(default_out()) if comm.rank == 0 else None))
     check_output_dir(comm, out, overwrite)
     setup_logging(comm, quiet, out / "run.log" if comm.rank == 0 else None)

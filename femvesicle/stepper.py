@@ -1,7 +1,9 @@
 """The split-step loop: one ``advance(dt)`` per time step, in the order of the scheme.
 
+    coupled         Steps 1–4: membrane, composition, fluid (projection), inextensibility λ
+                    (physics.flow = "shear" or "quiescent")
     no-flow         Step 1 membrane (φ, ω, g), Step 2 composition (c, ω_c); u ≡ 0
-    fixed-membrane  Step 2 only, φ held and ω its projection (paper section 3.1)
+    fixed-membrane  Step 2 only, φ held and ω from the initial profile (paper section 3.1)
 
 Each step owns its forms, matrices and KSP; a stepper is rebuilt (``make``)
 when the State is rebuilt on a new mesh.
@@ -9,6 +11,50 @@ when the State is rebuilt on a new mesh.
 from __future__ import annotations
 
 from femvesicle.io import logger
+
+
+def capillary_dt(cfg) -> float:
+    """Largest Δt for the explicit surface-tension force: 0.5 min(μ) h / (Cs max σ).
+
+    The membrane force enters the momentum equation explicitly (Fⁿ), so a
+    capillary wave of length h must not be amplified in one viscous step
+    (Δt ≲ μh/σ). Measured (2D ellipse, h = 0.05, default physics, quiescent):
+    energy decreasing at Δt = 5·10⁻⁴, a bump at 10⁻³, growth at 5·10⁻³
+    (μh/σ = 1.9·10⁻³)."""
+    p = cfg.physics
+    sigma_max = max(1.0, p.sigma_S)
+    if p.Cs == 0:
+        return float("inf")
+    return 0.5 * min(1.0, p.mu_ratio) * cfg.mesh.h_membrane / (p.Cs * sigma_max)
+
+
+class Coupled:
+    """The full split-step scheme with the fluid (MODEL.md Steps 1–4)."""
+
+    def __init__(self, state, cfg):
+        from femvesicle.composition import CompositionStep
+        from femvesicle.fluid import FluidStep, InextensibilityStep
+        from femvesicle.membrane import MembraneStep
+
+        p = cfg.physics
+        self.membrane = MembraneStep(state, cfg)
+        self.composition = CompositionStep(state, cfg)
+        self.fluid = FluidStep(state, cfg, boundary=p.boundary, pressure_update=cfg.solver.pressure_update)
+        self.inextensibility = (InextensibilityStep(state, cfg, boundary=self.fluid.boundary)
+                                if p.inextensibility else None)
+        logger.info("inextensibility %s", f"on (xi = {p.xi:g})" if p.inextensibility else "off (lambda = 0)")
+        dt_max = capillary_dt(cfg)
+        if cfg.time.dt > dt_max:
+            logger.warning("time.dt = %g exceeds the explicit membrane-force limit %.2g "
+                           "(0.5 min(mu) h_membrane / (Cs max(sigma)), docs/coupled.md): "
+                           "the energy may grow", cfg.time.dt, dt_max)
+
+    def advance(self, dt: float) -> None:
+        self.membrane.advance(dt)      # (φ, ω, g)ⁿ⁺¹, advected by uⁿ
+        self.composition.advance(dt)   # (c, ω_c)ⁿ⁺¹ with ζ(φⁿ⁺¹), ωⁿ⁺¹
+        self.fluid.advance(dt)         # uⁿ⁺¹, pⁿ⁺¹ with Fⁿ and ∇·(ζPλⁿ)
+        if self.inextensibility is not None:
+            self.inextensibility.advance()  # λⁿ⁺¹ from P:∇uⁿ⁺¹
 
 
 class NoFlow:
@@ -39,6 +85,6 @@ class FixedMembrane:
 
 
 def make(state, cfg, mode: str):
-    cls = {"no-flow": NoFlow, "fixed-membrane": FixedMembrane}[mode]
+    cls = {"coupled": Coupled, "no-flow": NoFlow, "fixed-membrane": FixedMembrane}[mode]
     logger.info("stepper: %s (%s)", mode, cls.__doc__.strip().splitlines()[0])
     return cls(state, cfg)

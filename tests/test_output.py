@@ -89,10 +89,26 @@ def test_unwritable_output_folder(tmp_path, capsys):
     assert "not a folder" in capsys.readouterr().err
 
 
-def test_unimplemented_mode_refused_before_output(tmp_path):
-    with pytest.raises(config.ConfigError, match="physics.flow = 'shear'"):
-        run(config.load(overrides=FAST + ["physics.flow='shear'", "time.t_end=1"]), out=tmp_path / "s")
-    assert not (tmp_path / "s").exists()
+@pytest.mark.mpi
+def test_coupled_quiescent_energy_decreases(shared_tmp):
+    """Steps 1–4 with walls at rest: F + Re∫½|u|² is non-increasing, ∫φ conserved."""
+    cfg = config.load(overrides=FAST + ["physics.flow='quiescent'", "time.t_end=0.006", "time.dt=0.0005",
+                                        "output.every=2"])
+    run(cfg, out=shared_tmp / "quiescent", quiet=True)
+    d = read_csv(shared_tmp / "quiescent" / "diagnostics.csv")
+    assert len(d["t"]) == 7
+    assert np.all(np.diff(d["E_total"]) < 0), d["E_total"]
+    assert np.abs(d["volume"] / d["volume"][0] - 1).max() < 1e-10
+    assert d["E_kin"][0] == 0 and d["E_kin"][-1] < d["E_kin"][1]  # the flow the membrane drives decays
+
+
+def test_coupled_shear_tilts_vesicle(tmp_path):
+    """In shear u = (γy, 0) an ellipse aligned with x tilts toward positive θ (the extension axis)."""
+    cfg = config.load(overrides=FAST + ["physics.flow='shear'", "time.t_end=0.01", "time.dt=0.0005",
+                                        "output.every=10"])
+    run(cfg, out=tmp_path / "shear", quiet=True)
+    d = read_csv(tmp_path / "shear" / "diagnostics.csv")
+    assert abs(d["theta_deg"][0]) < 0.1 and d["theta_deg"][-1] > d["theta_deg"][1] > 0.05
 
 
 def test_writer_refuses_nan_fields(tmp_path):
