@@ -26,22 +26,31 @@ def has_mumps() -> bool:
     return PETSc.Sys.hasExternalPackage("mumps")
 
 
+#: (prefix, key) of every option make_ksp set as a default, not given by the user.
+_DEFAULTED: set[tuple[str, str]] = set()
+
+
 def make_ksp(comm, prefix: str, defaults: dict, A: PETSc.Mat | None = None) -> PETSc.KSP:
     """A KSP with options prefix ``prefix``; ``defaults`` are set only where the user
-    gave no ``-<prefix>option`` on the command line or in PETSC_OPTIONS."""
+    gave no ``-<prefix>option`` on the command line or in PETSC_OPTIONS.
+
+    The defaults stay in PETSc's options database (MUMPS and fieldsplit read theirs
+    only when the preconditioner is set up), but they are remembered as ours: a
+    later KSP with the same prefix replaces them, and drops those it does not set,
+    instead of mistaking them for user options."""
     opts = PETSc.Options()
-    ours = [prefix + k for k in defaults if not opts.hasName(prefix + k)]
+    for pk in [pk for pk in _DEFAULTED if pk[0] == prefix and pk[1] not in defaults]:
+        opts.delValue(pk[0] + pk[1])
+        _DEFAULTED.discard(pk)
     for key, value in defaults.items():
-        if prefix + key in ours:
+        if (prefix, key) in _DEFAULTED or not opts.hasName(prefix + key):
             opts.setValue(prefix + key, value)
+            _DEFAULTED.add((prefix, key))
     ksp = PETSc.KSP().create(comm)
     ksp.setOptionsPrefix(prefix)
     if A is not None:
         ksp.setOperators(A)
     ksp.setFromOptions()
-    # Defaults must not outlive this KSP: a later KSP with the same prefix would take them as user options.
-    for name in ours:
-        opts.delValue(name)
     return ksp
 
 
