@@ -34,34 +34,50 @@ def body_coordinates(x: np.ndarray, vesicle, dim: int) -> np.ndarray:
     return rotation(dim, vesicle.angle_deg).T @ y
 
 
-def ellipsoid_distance(y: np.ndarray, a: np.ndarray, iters: int = 80) -> np.ndarray:
-    """Signed distance of body-frame points y (dim, N) to the ellipsoid with semi-axes a."""
+def ellipsoid_distance(y: np.ndarray, a: np.ndarray, iters: int = 80, cutoff: float | None = None) -> np.ndarray:
+    """Signed distance of body-frame points y (dim, N) to the ellipsoid with semi-axes a.
+
+    With ``cutoff``, points provably farther than it (min a·|ρ − 1| > cutoff, ρ² = Σy²/a²,
+    a lower bound of the distance) get that lower bound instead of the exact value:
+    callers that only need the distance near the membrane skip the Newton solve."""
     a = np.asarray(a, dtype=float)[:, None]
     if np.allclose(a, a[0]):
         return np.linalg.norm(y, axis=0) - a[0, 0]
-    a2 = a**2
-    lo = -a2.min() * (1 - 1e-12) * np.ones(y.shape[1])
+    if cutoff is not None:
+        rho = np.sqrt(((y / a) ** 2).sum(axis=0))
+        lb = a.min() * (rho - 1)
+        near = np.abs(lb) <= cutoff
+        out = lb.copy()
+        out[near] = ellipsoid_distance(y[:, near], a[:, 0], iters)
+        return out
+    a2, amin2 = a**2, (a**2).min()
     rho = np.sqrt(((y / a) ** 2).sum(axis=0))
-    hi = np.maximum(np.linalg.norm(y, axis=0) * a.max(), 1e-14)  # F(hi) <= 0
-    t = np.where(rho >= 1, 0.0, lo * 0.5)
 
-    def F(t):
+    def F(t, y=y):
         return ((a * y / (a2 + t)) ** 2).sum(axis=0) - 1
 
-    for _ in range(iters):
-        Ft = F(t)
-        lo = np.where(Ft > 0, t, lo)
-        hi = np.where(Ft <= 0, t, hi)
-        dF = (-2 * (a * y) ** 2 / (a2 + t) ** 3).sum(axis=0)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            tn = t - Ft / dF
-        bad = ~np.isfinite(tn) | (tn <= lo) | (tn >= hi)
-        t = np.where(bad, 0.5 * (lo + hi), tn)
-    p = a2 * y / (a2 + t)
-    # No root above −min a² (F(lo) <= 0): y lies (nearly) on the plane of the smallest
-    # axes and the closest point has t = −min a² (Eberly's degenerate case).
-    amin2 = a2.min()
+    # No root above −min a² (F there <= 0): y lies (nearly) on the plane of the smallest
+    # axes, inside, and the closest point has t = −min a² (Eberly's degenerate case).
     deg = (F(-amin2 * (1 - 1e-12)) <= 0) & (rho < 1)
+    t = np.zeros(y.shape[1])
+    act = np.flatnonzero(~deg)
+    ya = y[:, act]
+    lo = np.full(act.size, -amin2 * (1 - 1e-12))
+    hi = np.maximum(np.linalg.norm(ya, axis=0) * a.max(), 1e-14)  # F(hi) <= 0
+    ta = np.where(rho[act] >= 1, 0.0, 0.5 * lo)
+    for _ in range(iters):
+        Ft = F(ta, ya)
+        if np.abs(Ft).max(initial=0.0) < 1e-13:  # safeguarded Newton converged everywhere
+            break
+        lo = np.where(Ft > 0, ta, lo)
+        hi = np.where(Ft <= 0, ta, hi)
+        dF = (-2 * (a * ya) ** 2 / (a2 + ta) ** 3).sum(axis=0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tn = ta - Ft / dF
+        bad = ~np.isfinite(tn) | (tn <= lo) | (tn >= hi)
+        ta = np.where(bad, 0.5 * (lo + hi), tn)
+    t[act] = ta
+    p = a2 * y / (a2 + t)
     if deg.any():
         yd = y[:, deg]
         small = np.isclose(a2[:, 0], amin2)
@@ -79,9 +95,10 @@ def ellipsoid_distance(y: np.ndarray, a: np.ndarray, iters: int = 80) -> np.ndar
     return np.where(rho < 1, -d, d)
 
 
-def signed_distance(x: np.ndarray, vesicle, dim: int) -> np.ndarray:
-    """Signed distance (negative inside) of points x (3, N) or (dim, N) to the initial membrane."""
-    return ellipsoid_distance(body_coordinates(x, vesicle, dim), semi_axes(vesicle, dim))
+def signed_distance(x: np.ndarray, vesicle, dim: int, cutoff: float | None = None) -> np.ndarray:
+    """Signed distance (negative inside) of points x (3, N) or (dim, N) to the initial membrane
+    (exact within ``cutoff`` of it, a lower bound beyond: see ellipsoid_distance)."""
+    return ellipsoid_distance(body_coordinates(x, vesicle, dim), semi_axes(vesicle, dim), cutoff=cutoff)
 
 
 def gmsh_distance_expr(vesicle, dim: int) -> str:

@@ -42,7 +42,8 @@ def phi_profile(d: np.ndarray, eps: float, profile: str = "equilibrium") -> np.n
 def set_phi(state: State, cfg) -> None:
     dim = state.dim
     v, eps = cfg.vesicle, cfg.interface.eps_phi
-    state.phi.interpolate(lambda x: phi_profile(geometry.signed_distance(x, v, dim), eps, v.profile))
+    far = 40 * SQRT2 * eps  # tanh saturates to ±1 in double precision well before
+    state.phi.interpolate(lambda x: phi_profile(geometry.signed_distance(x, v, dim, far), eps, v.profile))
     state.phi.x.scatter_forward()
 
 
@@ -53,12 +54,13 @@ def omega_profile(x: np.ndarray, cfg, dim: int, h: float = 1e-4) -> np.ndarray:
     first two terms cancel and ω = −ηεφ'(d)Δd."""
     v, eps = cfg.vesicle, cfg.interface.eps_phi
     w = SQRT2 * eps if v.profile == "equilibrium" else 2 * SQRT2 * eps
-    d = geometry.signed_distance(x, v, dim)
+    far = 20 * w  # beyond, φ' and ω vanish in double precision
+    d = geometry.signed_distance(x, v, dim, far)
     lap = np.zeros_like(d)
     for k in range(dim):
         e = np.zeros((x.shape[0], 1))
         e[k] = h
-        lap += geometry.signed_distance(x + e, v, dim) + geometry.signed_distance(x - e, v, dim) - 2 * d
+        lap += geometry.signed_distance(x + e, v, dim, far) + geometry.signed_distance(x - e, v, dim, far) - 2 * d
     lap = np.clip(lap / h**2, -1 / eps, 1 / eps)  # the medial axis is a kink; φ' ≈ 0 there
     phi = np.tanh(-d / w)
     dphi = -(1 - phi**2) / w  # dφ/dd
