@@ -27,6 +27,14 @@ or the fixed φ), ωⁿ⁺¹ = ``state.omega``, uⁿ = ``state.u``, cⁿ = ``sta
 ``advance`` (or at construction).
 
 :func:`run_fixed_membrane` runs the step alone on a fixed membrane (section 3.1).
+
+With ``physics.boundary = "walls_periodic"`` c and ω_c are periodic across the
+non-wall faces (x in 2D, x and y in 3D): a dolfinx_mpc MultiPointConstraint on
+each of W.sub(0), W.sub(1) (``membrane.periodic_space``), MPC assembly, solve
+into an MPC-layout vector, back-substitution and a copy of its owned values into
+the ordinary work function (never a collapse of the MPC space: PLATFORM.md).
+The walls keep the natural no-flux conditions; ``box_shear`` assembles with plain
+dolfinx, as before.
 """
 from __future__ import annotations
 
@@ -108,9 +116,20 @@ class CompositionStep:
                                  cfg.physics, i.eps_phi, i.eps_c, self.dt, self.delta,
                                  degree=state.degree)
         self.a, self.L = fem.form(a), fem.form(L)
-        self.A = fem.petsc.create_matrix(self.a)
-        self.b = fem.petsc.create_vector(self.L)
         self.w = fem.Function(self.W)  # work function: the solve writes here, never into the state
+        #: walls_periodic: the periodic MPC on W (c, ω_c); None for box_shear
+        self.space = None
+        if cfg.physics.boundary == "walls_periodic":
+            from femvesicle.membrane import periodic_space
+
+            self.space = periodic_space(self.W)
+        if self.space is None:
+            self.A = fem.petsc.create_matrix(self.a)
+            self.b = fem.petsc.create_vector(self.L)
+            self._x = self.w.vector  # the solve writes into w directly
+        else:  # MPC layout (more ghosts than W): solve into _x, then copy into w
+            self.A = self.space.matrix(self.a)
+            self.b, self._x = self.space.new_vector(), self.space.new_vector()
         self._map_c = _sub_map(state.V, self.W, 0)
         self._map_w = _sub_map(state.V, self.W, 1)
 
@@ -146,6 +165,10 @@ class CompositionStep:
     def assemble(self, dt: float) -> None:
         """Assemble A and b for a step of length dt into the existing Mat and Vec."""
         self.dt.value = dt
+        if self.space is not None:
+            self.space.matrix(self.a, A=self.A)
+            self.space.rhs(self.L, self.b)
+            return
         self.A.zeroEntries()
         fem.petsc.assemble_matrix(self.A, self.a)
         self.A.assemble()
@@ -154,14 +177,23 @@ class CompositionStep:
         fem.petsc.assemble_vector(self.b, self.L)
         self.b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
 
+    def _load_guess(self) -> None:
+        """The state's c, ω_c as the initial guess (iterative mode)."""
+        self.w.x.array[self._map_c] = self.state.c.x.array
+        self.w.x.array[self._map_w] = self.state.omega_c.x.array
+        if self.space is not None:  # the guess lives in the MPC-layout vector
+            n = self.W.dofmap.index_map.size_local
+            with self._x.localForm() as loc:
+                loc.array[:n] = self.w.x.array[:n]
+            self._x.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
+
     def _solve(self) -> int:
-        x = self.w.vector
+        x = self._x
         if not self.iterative:
             return solve(self.ksp, self.b, x, "composition step")
         # Lagged LU: reuse the last factorization; refactor when it no longer serves.
         self.ksp.setInitialGuessNonzero(True)
-        self.w.x.array[self._map_c] = self.state.c.x.array
-        self.w.x.array[self._map_w] = self.state.omega_c.x.array
+        self._load_guess()
         if self._factored:
             self.ksp.getPC().setReusePreconditioner(True)
             try:
@@ -169,8 +201,7 @@ class CompositionStep:
                 if its <= self.refactor_its:
                     return its
             except SolverError:
-                self.w.x.array[self._map_c] = self.state.c.x.array
-                self.w.x.array[self._map_w] = self.state.omega_c.x.array
+                self._load_guess()
         self.ksp.getPC().setReusePreconditioner(False)
         self.factorizations += 1
         its = solve(self.ksp, self.b, x, "composition step")
@@ -183,6 +214,9 @@ class CompositionStep:
         Raises SolverError (state unchanged) when the solve fails."""
         self.assemble(dt)
         its = self._solve()
+        if self.space is not None:  # slaves from their masters, owned values into w
+            self.space.finish(self._x)
+            self.space.copy(self._x, self.w)
         self.w.x.scatter_forward()
         arr = self.w.x.array
         if not np.isfinite(arr).all():  # solve() checks the global norm; this is the local guard
@@ -197,6 +231,8 @@ class CompositionStep:
         self.ksp.destroy()
         self.A.destroy()
         self.b.destroy()
+        if self.space is not None:
+            self._x.destroy()
 
 
 # ---------------------------------------------------------------- fixed membrane (section 3.1)

@@ -4,6 +4,13 @@ The weak form is in :mod:`femvesicle.forms.membrane`; this module owns its
 compiled forms, matrix and KSP (options prefix ``membrane_``), and the free
 energy that the step must not increase without flow (:class:`MembraneEnergy`).
 :func:`relax` runs the step alone with u ≡ 0 (no-flow relaxation).
+
+With ``physics.boundary = "walls_periodic"`` φ, ω and g are periodic across the
+non-wall faces (x in 2D, x and y in 3D; MODEL.md "Boundary conditions"): a
+dolfinx_mpc MultiPointConstraint on each sub-space of W (``periodic_space``),
+MPC assembly and back-substitution; the L² projections (b̃ⁿ, and ω(φ) of
+MembraneEnergy) are periodic too. The walls keep the natural no-flux conditions.
+``box_shear`` assembles with plain dolfinx, as before.
 """
 from __future__ import annotations
 
@@ -17,6 +24,7 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 import dolfinx.fem.petsc  # noqa: F401  (fem.petsc)
+from femvesicle.boundary import Box, ConstrainedSpace, periodic_mpc
 from femvesicle.forms import energy as E
 from femvesicle.forms.membrane import (area_tension, b_expression, membrane_form, mixed_element,
                                        quadrature_degree)
@@ -47,21 +55,49 @@ ITERATIVE = {
 DT_STABLE = {2: 10.0, 3: 10.0}
 
 
-class _Projector:
-    """L² projection onto V (the State's P1 or P2 space) of ``rhs(v)`` (∫ out·v = ∫ rhs(v)), matrix and KSP built once."""
+def is_periodic(cfg) -> bool:
+    """True for ``physics.boundary = "walls_periodic"``: the phase fields are periodic."""
+    return cfg.physics.boundary == "walls_periodic"
 
-    def __init__(self, V, rhs, prefix: str):
+
+def periodic_space(V) -> ConstrainedSpace:
+    """V (scalar or mixed) with every (sub-)space periodic across the non-wall box faces
+    (femvesicle.boundary.periodic_mpc: + faces slaves of − faces, W.sub(i) one by one).
+    Collective."""
+    subs = [V.sub(i) for i in range(V.num_sub_spaces)] or None
+    return ConstrainedSpace(V, periodic_mpc(V, Box.of(V.mesh), subspaces=subs))
+
+
+class _Projector:
+    """L² projection onto V (the State's P1 or P2 space) of ``rhs(v)`` (∫ out·v = ∫ rhs(v)), matrix and KSP built once.
+
+    ``space``: a periodic ConstrainedSpace on V (walls_periodic), or None (plain dolfinx)."""
+
+    def __init__(self, V, rhs, prefix: str, space: ConstrainedSpace | None = None):
         u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
         dx = ufl.dx(domain=V.mesh)
-        self.M = fem.petsc.assemble_matrix(fem.form(u * v * dx))
-        self.M.assemble()
+        self.space = space
+        a = fem.form(u * v * dx)
         self.L = fem.form(rhs(v) * dx)
-        self.rhs = fem.petsc.create_vector(self.L)
+        if space is None:
+            self.M = fem.petsc.assemble_matrix(a)
+            self.M.assemble()
+            self.rhs = fem.petsc.create_vector(self.L)
+            self.x = None
+        else:
+            self.M = space.matrix(a)
+            self.rhs, self.x = space.new_vector(), space.new_vector()
         self.ksp = make_ksp(V.mesh.comm, prefix, {"ksp_type": "cg", "pc_type": "jacobi",
                                                   "ksp_rtol": 1e-12, "ksp_atol": 1e-14}, self.M)
         self.out = fem.Function(V)
 
     def __call__(self) -> fem.Function:
+        if self.space is not None:
+            self.space.rhs(self.L, self.rhs)
+            solve(self.ksp, self.rhs, self.x, "L2 projection")
+            self.space.finish(self.x)
+            self.space.copy(self.x, self.out)
+            return self.out
         with self.rhs.localForm() as loc:
             loc.set(0.0)
         fem.petsc.assemble_vector(self.rhs, self.L)
@@ -71,8 +107,9 @@ class _Projector:
         return self.out
 
     def destroy(self):
-        for obj in (self.ksp, self.M, self.rhs):
-            obj.destroy()
+        for obj in (self.ksp, self.M, self.rhs, self.x):
+            if obj is not None:
+                obj.destroy()
 
 
 def _sub_to_V(W, V) -> list[np.ndarray]:
@@ -95,14 +132,19 @@ class MembraneEnergy:
     linearized ωⁿ⁺¹ the step returns), so F is a function of (φ, c) alone.
     Also returned: ``bending_sharp`` = ∫κω²/(2εη) (the Helfrich ∫κH²/2 dS),
     S = ∫ζ_φ, ``volume`` = ∫(1 + φ)/2 and ``phi_integral`` = ∫φ.
+    With walls_periodic the projection of ω is periodic (its by-parts boundary
+    term cancels across the periodic faces); ``space`` shares a periodic
+    ConstrainedSpace on state.V (e.g. ``MembraneStep.scalar_space``).
     """
 
-    def __init__(self, state, cfg):
+    def __init__(self, state, cfg, space: ConstrainedSpace | None = None):
         self.state, self.cfg = state, cfg
         p, i = cfg.physics, cfg.interface
         eps, dx = i.eps_phi, ufl.dx(domain=state.mesh)
         phi, c = state.phi, state.c
-        self._omega = _Projector(state.V, lambda v: E.omega_rhs(phi, v, eps), "membrane_omega_")
+        if space is None and is_periodic(cfg):
+            space = periodic_space(state.V)
+        self._omega = _Projector(state.V, lambda v: E.omega_rhs(phi, v, eps), "membrane_omega_", space)
         om = self._omega.out
         self._forms = {
             "bending": fem.form(E.bending_energy(om, c, p, eps) * dx),
@@ -148,6 +190,13 @@ class MembraneStep:
     ``refactor_its`` iterations (ITERATIVE). Options ``-membrane_...``
     override either.
 
+    Boundary (cfg.physics.boundary): "walls_periodic" makes φ, ω, g periodic
+    across the non-wall faces with dolfinx_mpc (``space``: the MPC on each
+    W.sub(i); the matrix has identity rows at the slaves, the solution is
+    back-substituted and its owned values copied into the ordinary work
+    function ``w``), and the b̃ⁿ projection periodic (``scalar_space``);
+    "box_shear" keeps the plain no-flux assembly (``space`` is None).
+
     Time step (docs/membrane.md). For the defaults (Ca = 36, Cs = 27,
     M_s = 2000, Pe = 1000, ε = 0.05), from the equilibrium profile, F
     decreased at every step for Δt ≤ 10 in 2D (h/ε = 0.25 … 0.8); the first
@@ -172,17 +221,26 @@ class MembraneStep:
         self.W = fem.FunctionSpace(mesh, mixed_element(mesh, state.degree))  # V × V × V
         self.w = fem.Function(self.W)  # work solution: copied to the State only when finite
         self._maps = _sub_to_V(self.W, state.V)
+        self.periodic = is_periodic(cfg)
+        #: walls_periodic: the MPCs on W (φ, ω, g) and on V (projections); None for box_shear
+        self.space = periodic_space(self.W) if self.periodic else None
+        self.scalar_space = periodic_space(state.V) if self.periodic else None
         self.dt = fem.Constant(mesh, PETSc.ScalarType(cfg.time.dt))  # Δt
         self.tau = fem.Constant(mesh, PETSc.ScalarType(0.0))  # τⁿ = M_s (S(φⁿ) − S₀)/S₀
         # b̃ⁿ as a function of V, so that ∇b̃ⁿ exists (it contains |∇cⁿ|²)
         self._b = _Projector(state.V, lambda v: b_expression(state.c, state.omega_c, p, i.eps_c) * v,
-                             "membrane_b_")
+                             "membrane_b_", self.scalar_space)
         self._S = fem.form(E.zeta(state.phi, eps) * ufl.dx(domain=mesh))
         a, L = membrane_form(self.W, state.phi, state.c, state.u, self._b.out, self.tau, self.dt, p, eps,
                              qdeg=quadrature_degree(state.degree))
         self._a, self._L = fem.form(a), fem.form(L)
-        self.A = fem.petsc.create_matrix(self._a)
-        self.rhs = fem.petsc.create_vector(self._L)
+        if self.space is None:
+            self.A = fem.petsc.create_matrix(self._a)
+            self.rhs = fem.petsc.create_vector(self._L)
+            self._x = self.w.vector  # the solve writes into w directly
+        else:  # MPC layout (more ghosts than W): solve into _x, then copy into w
+            self.A = self.space.matrix(self._a)
+            self.rhs, self._x = self.space.new_vector(), self.space.new_vector()
         if math.isnan(state.S0):
             state.S0 = self.area()
 
@@ -234,6 +292,10 @@ class MembraneStep:
                         S_new / s.S0 - 1, scale, float(self.dt.value))
 
     def _assemble(self) -> None:
+        if self.space is not None:
+            self.space.matrix(self._a, A=self.A)
+            self.space.rhs(self._L, self.rhs)
+            return
         self.A.zeroEntries()
         fem.petsc.assemble_matrix(self.A, self._a)
         self.A.assemble()
@@ -244,7 +306,7 @@ class MembraneStep:
 
     def _solve(self) -> None:
         if not self.iterative:
-            solve(self.ksp, self.rhs, self.w.vector, "membrane step")
+            solve(self.ksp, self.rhs, self._x, "membrane step")
             self.n_factorizations += 1
             return
         # Reuse the last factorization; refactor when it has gone stale.
@@ -254,7 +316,7 @@ class MembraneStep:
             if attempt == 1:
                 self._load_state_into_w()  # a failed GMRES leaves garbage as initial guess
             try:
-                its = solve(self.ksp, self.rhs, self.w.vector, "membrane step")
+                its = solve(self.ksp, self.rhs, self._x, "membrane step")
             except SolverError:
                 if refactor:
                     raise
@@ -269,6 +331,11 @@ class MembraneStep:
         s = self.state
         for m, f in zip(self._maps, (s.phi, s.omega, s.g)):
             self.w.x.array[m] = f.x.array
+        if self.space is not None:  # the initial guess lives in the MPC-layout vector
+            n = self.W.dofmap.index_map.size_local
+            with self._x.localForm() as loc:
+                loc.array[:n] = self.w.x.array[:n]
+            self._x.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
 
     # ------------------------------------------------------------ the step
     def advance(self, dt: float) -> None:
@@ -286,6 +353,9 @@ class MembraneStep:
         if self.iterative:
             self._load_state_into_w()
         self._solve()
+        if self.space is not None:  # slaves from their masters, owned values into w
+            self.space.finish(self._x)
+            self.space.copy(self._x, self.w)
         self.w.x.scatter_forward()
         finite = bool(np.isfinite(self.w.x.array).all())
         if not s.comm.allreduce(finite, op=MPI.LAND):
@@ -298,6 +368,8 @@ class MembraneStep:
     def destroy(self) -> None:
         for obj in (self.ksp, self.A, self.rhs):
             obj.destroy()
+        if self.space is not None:
+            self._x.destroy()
         self._b.destroy()
 
 
@@ -311,7 +383,7 @@ def relax(state, cfg, n_steps: int, dt: float | None = None, callback=None,
     """
     dt = cfg.time.dt if dt is None else dt
     step = step or MembraneStep(state, cfg)
-    energy = MembraneEnergy(state, cfg)
+    energy = MembraneEnergy(state, cfg, space=step.scalar_space)
     out = [energy()]
     for _ in range(n_steps):
         step.advance(dt)

@@ -14,6 +14,14 @@ Band (``refine="band"``)
     MathEval string (``femvesicle.geometry.gmsh_distance_expr``).  ``refine="uniform"``
     uses ``h_membrane`` everywhere.
 
+Periodic (``periodic=True``, ``physics.boundary = "walls_periodic"``)
+    The non-wall faces (x± in 2D; x± and y± in 3D) get matching meshes: gmsh
+    ``setPeriodic`` makes each + face a translated copy of the − face (in 3D gmsh
+    derives the periodic curves and corner points of those faces), so every node on a
+    + face is an exact translate of one on the − face (the periodic MPCs of
+    femvesicle.boundary need that: node-for-node matching faces). The wall faces
+    (y± in 2D, z± in 3D) are free.
+
 Every failure (bad input, gmsh error, malformed mesh) raises :class:`MeshError` on every
 rank with the same message.
 """
@@ -151,7 +159,25 @@ class _GmshSession:
             gmsh.option.setNumber(k, v)
 
 
-def _gmsh_model(dim, L, h_membrane, h_bulk, band_width, distance_expr, refine) -> int:
+def periodic_axes(dim: int) -> tuple[int, ...]:
+    """The non-wall axes: x in 2D, x and y in 3D (the walls are y = ±L in 2D, z = ±L in 3D)."""
+    return tuple(range(dim - 1))
+
+
+def _set_periodic(dim, L, faces) -> None:
+    """Mesh each + face of a periodic axis as the translate by 2 L_axis of the − face."""
+    for ax in periodic_axes(dim):
+        shift = [0.0, 0.0, 0.0]
+        shift[ax] = 2 * L[ax]
+        affine = [1.0, 0.0, 0.0, shift[0],
+                  0.0, 1.0, 0.0, shift[1],
+                  0.0, 0.0, 1.0, shift[2],
+                  0.0, 0.0, 0.0, 1.0]
+        name = "xyz"[ax]
+        gmsh.model.mesh.setPeriodic(dim - 1, faces[name + "+"], faces[name + "-"], affine)
+
+
+def _gmsh_model(dim, L, h_membrane, h_bulk, band_width, distance_expr, refine, periodic=False) -> int:
     """Box, physical groups, size field and mesh in the current gmsh model; returns #cells."""
     occ, mesh = gmsh.model.occ, gmsh.model.mesh
     if dim == 2:
@@ -174,6 +200,8 @@ def _gmsh_model(dim, L, h_membrane, h_bulk, band_width, distance_expr, refine) -
     for name, tags in faces.items():
         gmsh.model.addPhysicalGroup(dim - 1, tags, WALL_TAGS[name])
         gmsh.model.setPhysicalName(dim - 1, WALL_TAGS[name], name)
+    if periodic:
+        _set_periodic(dim, L, faces)
 
     scale = 1.0 / GMSH_3D_EDGE_RATIO if dim == 3 else 1.0
     if refine == "band":
@@ -198,20 +226,24 @@ def _gmsh_model(dim, L, h_membrane, h_bulk, band_width, distance_expr, refine) -
 
 # ---------------------------------------------------------------- public API
 def build_box_mesh(comm, dim, half_lengths, h_membrane, h_bulk, band_width,
-                   distance_expr=None, refine="band", rank=0):
+                   distance_expr=None, refine="band", rank=0, periodic=False):
     """Mesh of Π [−L_i, L_i] refined in a band around the membrane (see module docstring).
 
+    ``periodic``: matching nodes on the opposite non-wall faces (x± in 2D; x±, y± in 3D).
     Collective on ``comm``; gmsh runs on ``rank`` only.  Returns
     ``(mesh, cell_tags, facet_tags)``; raises :class:`MeshError` on every rank.
     """
     L, h_membrane, h_bulk, band_width = _validate(comm, dim, half_lengths, h_membrane, h_bulk,
                                                   band_width, distance_expr, refine, rank)
+    if not isinstance(periodic, (bool, np.bool_)):
+        raise MeshError(f"periodic = {periodic!r} must be True or False")
 
     error, n_gmsh, session = None, 0, _GmshSession()
     if comm.rank == rank:
         try:
             session.start()
-            n_gmsh = _gmsh_model(dim, L, h_membrane, h_bulk, band_width, distance_expr, refine)
+            n_gmsh = _gmsh_model(dim, L, h_membrane, h_bulk, band_width, distance_expr, refine,
+                                 bool(periodic))
             errors = session.errors()
             if errors:
                 raise RuntimeError("; ".join(errors))
@@ -240,19 +272,21 @@ def build_box_mesh(comm, dim, half_lengths, h_membrane, h_bulk, band_width,
 
 
 def mesh_from_config(comm, cfg):
-    """Box mesh for a validated :class:`femvesicle.config.Config` (sections [mesh], [vesicle])."""
+    """Box mesh for a validated :class:`femvesicle.config.Config` (sections [mesh], [vesicle]);
+    periodic (matching non-wall faces) when ``physics.boundary = "walls_periodic"``."""
     m = cfg.mesh
+    periodic = cfg.physics.boundary == "walls_periodic"
     t0 = time.perf_counter()
     out = build_box_mesh(comm, m.dim, m.half_lengths, m.h_membrane, m.h_bulk, m.band_width,
                          distance_expr=geometry.gmsh_distance_expr(cfg.vesicle, m.dim),
-                         refine=m.refine, rank=0)
+                         refine=m.refine, rank=0, periodic=periodic)
     msh = out[0]
     n_cells = msh.topology.index_map(msh.topology.dim).size_global
     n_verts = msh.topology.index_map(0).size_global
     if comm.rank == 0:
-        log.info("mesh: %dD %s, %d cells, %d vertices, h_membrane %g, h_bulk %g, band %g, built in %.2f s",
-                 m.dim, m.refine, n_cells, n_verts, m.h_membrane, m.h_bulk, m.band_width,
-                 time.perf_counter() - t0)
+        log.info("mesh: %dD %s%s, %d cells, %d vertices, h_membrane %g, h_bulk %g, band %g, built in %.2f s",
+                 m.dim, m.refine, " periodic" if periodic else "", n_cells, n_verts, m.h_membrane,
+                 m.h_bulk, m.band_width, time.perf_counter() - t0)
     return out
 
 

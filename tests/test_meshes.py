@@ -199,3 +199,79 @@ def test_caller_gmsh_session_is_left_running():
         assert gmsh.option.getNumber("Mesh.MeshSizeFromPoints") == 1
     finally:
         gmsh.finalize()
+
+
+# ---------------------------------------------------------------- periodic faces
+def face_nodes(msh, axis, value):
+    """Unique geometry nodes on the face x_axis = value, gathered from all ranks."""
+    x = msh.geometry.x[:, : msh.geometry.dim]
+    x = np.concatenate(msh.comm.allgather(x[np.abs(x[:, axis] - value) < 1e-12]))
+    return np.unique(x, axis=0)
+
+
+def periodic_node_mismatch(msh, L, axis):
+    """(#nodes on x_axis = −L, #nodes on +L, max distance from a translated + node to the
+    nearest − node and back): 0 when the faces match node for node."""
+    lo, hi = face_nodes(msh, axis, -L[axis]), face_nodes(msh, axis, L[axis])
+    shifted = hi.copy()
+    shifted[:, axis] -= 2 * L[axis]
+    d = np.linalg.norm(shifted[:, None, :] - lo[None, :, :], axis=2)
+    return len(lo), len(hi), max(d.min(axis=1).max(), d.min(axis=0).max())
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("dim, L, h, hb, refine", [
+    (2, (1.0, 0.5), 0.1, 0.1, "uniform"),
+    (2, (2.0, 1.5), 0.05, 0.25, "band"),
+    (3, (1.0, 0.75, 0.5), 0.25, 0.25, "uniform"),
+    (3, (1.2, 1.3, 1.2), 0.15, 0.4, "band"),
+])
+def test_periodic_faces_match(dim, L, h, hb, refine):
+    """periodic=True: every node on an x+ (and y+ in 3D) face is the translate by 2L of a node
+    on the opposite face, to 1e-12 (measured 0.0 in 3D, 6e-17 in 2D), on 1 and 2 ranks; the
+    walls and the tags are as without it."""
+    expr = circle_expr(dim) if refine == "band" else None
+    msh, _, ft = box.build_box_mesh(COMM, dim, L, h, hb, 0.2, expr, refine=refine, periodic=True)
+    for axis in box.periodic_axes(dim):
+        n_lo, n_hi, dist = periodic_node_mismatch(msh, L, axis)
+        assert n_lo == n_hi > 4 and dist < 1e-12, ("xyz"[axis], n_lo, n_hi, dist)
+    ds = ufl.Measure("ds", domain=msh, subdomain_data=ft)
+    for name, tag in list(box.WALL_TAGS.items())[: 2 * dim]:
+        axis = "xyz".index(name[0])
+        face = math.prod(2 * v for k, v in enumerate(L) if k != axis)
+        assert math.isclose(measure(msh, ds(tag)), face, rel_tol=1e-12), name
+
+
+@pytest.mark.mpi
+def test_non_periodic_3d_faces_do_not_match():
+    """Why periodic=True exists: without it gmsh meshes the 3D faces independently (on this
+    box the y faces differ by 0.045 = 0.18 h), which dolfinx_mpc can only interpolate."""
+    L = (1.0, 0.75, 0.5)
+    msh, _, _ = box.build_box_mesh(COMM, 3, L, 0.25, 0.25, 0.1, refine="uniform")
+    assert periodic_node_mismatch(msh, L, 1)[2] > 1e-3
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("boundary", ["walls_periodic", "box_shear"])
+def test_mesh_from_config_periodic(boundary):
+    """mesh_from_config makes the faces periodic exactly for physics.boundary = "walls_periodic"
+    (box_shear keeps the mesh it had, bit for bit: the same gmsh calls)."""
+    cfg = config.from_dict({"mesh": {"dim": 3, "half_lengths": [1.0, 1.0, 1.0], "h_membrane": 0.2,
+                                     "h_bulk": 0.3, "band_width": 0.2},
+                            "vesicle": {"shape": "sphere", "radius": 0.4},
+                            "interface": {"eps_phi": 0.1, "eps_c": 0.1},
+                            "physics": {"boundary": boundary}})
+    msh, _, _ = box.mesh_from_config(COMM, cfg)
+    L = cfg.mesh.half_lengths
+    dists = [periodic_node_mismatch(msh, L, ax)[2] for ax in (0, 1)]
+    if boundary == "walls_periodic":
+        assert max(dists) < 1e-12, dists
+    else:
+        ref, _, _ = box.build_box_mesh(COMM, 3, L, 0.2, 0.3, 0.2,
+                                       geometry.gmsh_distance_expr(cfg.vesicle, 3))
+        assert n_cells(msh) == n_cells(ref)
+
+
+def test_periodic_must_be_bool():
+    with pytest.raises(box.MeshError, match="^periodic"):
+        box.build_box_mesh(COMM, **{**GOOD, "periodic": "yes"})
