@@ -1,0 +1,342 @@
+"""A mesh that follows the moving membrane: build, monitor, remesh.
+
+Run-loop API (the steps hold forms on the old State, so rebuild them afterwards)::
+
+    policy = adapt.RemeshPolicy(cfg, every=None)        # or every=k steps
+    ...
+    if policy.due(state):
+        state = adapt.remesh(state, cfg)
+        steps = make_stepper(state, cfg)                # rebuild forms on the new mesh
+
+Mesh (:func:`adapted_mesh`): a structured coarse box (``create_rectangle`` /
+``create_box``) whose cells have mean edge ≈ ``BASE_FILL · h_membrane · 2^k ≤ h_bulk``
+is refined ``k`` times (Plaza refinement of the edges of marked cells, redistributed)
+where the distance to the membrane is below ``band_width`` plus one cell of the
+current level, until the cells there have mean edge ≤ ``ACCEPT · h_membrane``.
+The distance is measured to the zero level set of the *current* φ: the points where
+φ changes sign along the edges of the owned cells, all-gathered (O(surface) points),
+queried with a k-d tree (:class:`MembraneDistance`).  Wall facets are tagged again
+with :data:`femvesicle.meshes.box.WALL_TAGS`.
+
+Monitor (:class:`BandMonitor`): fires when some vertex with |φ| < ``phi_threshold``
+(0.9: |d| ≲ 2.1 ε_φ) belongs to a cell whose mean edge exceeds ``size_factor``
+(1.5) × h_membrane, i.e. when the membrane layer reaches the coarse cells beyond the
+band (allreduced; logged on rank 0 on logger "femvesicle").
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+
+import numpy as np
+from dolfinx import mesh as dmesh
+from mpi4py import MPI
+
+from femvesicle import geometry
+from femvesicle.meshes.box import WALL_TAGS
+from femvesicle.transfer import conserved, relative_change, transfer_state
+
+log = logging.getLogger("femvesicle")
+
+#: mean edge of a structured cell per leg length a: right triangles (a, a, √2 a);
+#: Kuhn tetrahedra (3 a, 2 √2 a, 1 √3 a).
+MEAN_EDGE = {2: (2 + math.sqrt(2)) / 3, 3: (3 + 2 * math.sqrt(2) + math.sqrt(3)) / 6}
+#: the finest level's mean edge is aimed at BASE_FILL · h_membrane (the box length
+#: is divided into whole cells, so it comes out at most this).
+BASE_FILL = 1.0
+#: a cell near the membrane is refined while its mean edge exceeds ACCEPT · h_membrane
+#: (> 1: a cell one level up has ~2 h, and Plaza children of tetrahedra can be a little
+#: longer than half their parent).
+ACCEPT = 1.25
+MAX_LEVELS = 12
+#: a cell is near the membrane when its nearest vertex is within band_width plus this
+#: many of its own longest edges (0 already refines every cell whose midpoint is in the
+#: band; 0.5 adds a half-cell buffer per level: 2D +10% vertices, 3D +44%).
+MARGIN_CELLS = 0.5
+
+
+# ---------------------------------------------------------------- geometry helpers
+def _cell_vertex_coords(msh, owned_only=True):
+    tdim = msh.topology.dim
+    imap = msh.topology.index_map(tdim)
+    n = imap.size_local if owned_only else imap.size_local + imap.num_ghosts
+    dofs = msh.geometry.dofmap.array.reshape(-1, tdim + 1)[:n]
+    return msh.geometry.x[dofs], dofs
+
+
+def _mean_edges(v: np.ndarray) -> np.ndarray:
+    k = v.shape[1]
+    i, j = np.triu_indices(k, 1)
+    return np.linalg.norm(v[:, i] - v[:, j], axis=2).mean(axis=1)
+
+
+def _max_edges(v: np.ndarray) -> np.ndarray:
+    k = v.shape[1]
+    i, j = np.triu_indices(k, 1)
+    return np.linalg.norm(v[:, i] - v[:, j], axis=2).max(axis=1)
+
+
+def wall_facet_tags(msh, half_lengths):
+    """MeshTags of the box faces x∓ = 1/2, y∓ = 3/4, z∓ = 5/6 (WALL_TAGS)."""
+    tdim = msh.topology.dim
+    msh.topology.create_connectivity(tdim - 1, tdim)
+    L = np.asarray(half_lengths, dtype=float)
+    idx, vals = [], []
+    for axis in range(tdim):
+        tol = 1e-10 * L[axis]
+        for side, sgn in (("-", -1.0), ("+", 1.0)):
+            f = dmesh.locate_entities_boundary(
+                msh, tdim - 1, lambda x, a=axis, s=sgn: np.abs(x[a] - s * L[a]) < tol)
+            idx.append(f)
+            vals.append(np.full(len(f), WALL_TAGS["xyz"[axis] + side], dtype=np.int32))
+    idx, vals = np.concatenate(idx), np.concatenate(vals)
+    # an edge/corner facet lies on one face only (facets are flat), but be safe: unique
+    idx, first = np.unique(idx, return_index=True)
+    return dmesh.meshtags(msh, tdim - 1, idx.astype(np.int32), vals[first])
+
+
+# ---------------------------------------------------------------- distance
+class MembraneDistance:
+    """|distance| to the zero level set of a P1 φ, from its edge crossings.
+
+    The crossing points of the owned cells' edges are all-gathered (every rank holds
+    the same set, so the result does not depend on the partition) and put in a
+    scipy k-d tree.  Its accuracy is the spacing of the crossings (~h_membrane),
+    ample for marking a band several cells wide.  ``__call__(x)`` takes (N, 3) or
+    (3, N) points and returns the unsigned distance (inf if φ has no zero)."""
+
+    def __init__(self, phi):
+        from scipy.spatial import cKDTree
+
+        V = phi.function_space
+        msh = V.mesh
+        comm = msh.comm
+        tdim = msh.topology.dim
+        n_own = msh.topology.index_map(tdim).size_local
+        cells = V.dofmap.list.array.reshape(-1, tdim + 1)[:n_own]
+        X = V.tabulate_dof_coordinates()
+        f = phi.x.array
+        i, j = np.triu_indices(tdim + 1, 1)
+        a, b = cells[:, i].ravel(), cells[:, j].ravel()
+        fa, fb = f[a], f[b]
+        cross = (fa * fb < 0) | ((fa == 0) & (fb != 0))
+        a, b, fa, fb = a[cross], b[cross], fa[cross], fb[cross]
+        s = fa / (fa - fb)
+        pts = X[a] + s[:, None] * (X[b] - X[a])
+        # zero vertices themselves
+        zero = np.flatnonzero(f[: V.dofmap.index_map.size_local] == 0)
+        pts = np.vstack([pts, X[zero]])
+        allp = comm.allgather(np.round(pts, 14))
+        allp = np.vstack(allp) if allp else np.zeros((0, 3))
+        self.points = np.unique(allp, axis=0) if len(allp) else allp
+        self.tree = cKDTree(self.points) if len(self.points) else None
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        if x.ndim == 2 and x.shape[0] == 3 and x.shape[1] != 3:
+            x = x.T
+        if self.tree is None:
+            return np.full(len(x), np.inf)
+        return self.tree.query(x)[0]
+
+
+class AnalyticDistance:
+    """|signed distance| to the configured (initial) vesicle, as MembraneDistance."""
+
+    def __init__(self, cfg):
+        self.vesicle, self.dim = cfg.vesicle, cfg.mesh.dim
+
+    def __call__(self, x):
+        x = np.asarray(x, dtype=float)
+        if x.ndim == 2 and x.shape[1] == 3:
+            x = x.T
+        return np.abs(geometry.signed_distance(x, self.vesicle, self.dim))
+
+
+# ---------------------------------------------------------------- the mesh
+def base_levels(h_membrane: float, h_bulk: float) -> int:
+    """Number k of refinement levels: the largest with 2^k BASE_FILL h_membrane ≤ h_bulk."""
+    return max(0, int(math.floor(math.log2(h_bulk / (BASE_FILL * h_membrane)) + 1e-9)))
+
+
+def base_mesh(comm, dim, half_lengths, h_membrane, h_bulk):
+    """Structured box whose k-times refined cells have mean edge ≤ BASE_FILL h_membrane."""
+    k = base_levels(h_membrane, h_bulk)
+    a0 = BASE_FILL * h_membrane * 2**k / MEAN_EDGE[dim]  # leg length of the base cells
+    L = np.asarray(half_lengths, dtype=float)
+    n = [int(math.ceil(2 * L[i] / a0 - 1e-9)) for i in range(dim)]
+    if dim == 2:
+        msh = dmesh.create_rectangle(comm, [-L, L], n, dmesh.CellType.triangle)
+    else:
+        msh = dmesh.create_box(comm, [-L, L], n, dmesh.CellType.tetrahedron)
+    return msh, k, n
+
+
+def adapted_mesh(comm, cfg, distance, band_width=None, margin_cells: float = MARGIN_CELLS):
+    """Box mesh refined around the membrane given by ``distance`` (callable, points
+    (N, 3) → unsigned distance).  Returns (mesh, facet_tags, info) (collective)."""
+    m = cfg.mesh
+    dim, h = m.dim, m.h_membrane
+    band = m.band_width if band_width is None else band_width
+    t0 = time.perf_counter()
+    msh, k, n = base_mesh(comm, dim, m.half_lengths, h, m.h_bulk)
+    levels = 0
+    for it in range(MAX_LEVELS):
+        v, gd = _cell_vertex_coords(msh, owned_only=True)
+        # distance at the local geometry nodes once, then per cell
+        d_nodes = distance(msh.geometry.x)
+        dmin = d_nodes[gd].min(axis=1) if len(gd) else np.zeros(0)
+        mean_e = _mean_edges(v) if len(v) else np.zeros(0)
+        reach = band + margin_cells * _max_edges(v) if len(v) else np.zeros(0)
+        mark = (dmin < reach) & (mean_e > ACCEPT * h)
+        n_mark = comm.allreduce(int(mark.sum()), op=MPI.SUM)
+        if n_mark == 0:
+            break
+        tdim = msh.topology.dim
+        msh.topology.create_entities(1)
+        msh.topology.create_connectivity(tdim, 1)
+        c2e = msh.topology.connectivity(tdim, 1).array.reshape(-1, (tdim + 1) * tdim // 2)
+        edges = np.unique(c2e[: len(mark)][mark]).astype(np.int32)
+        msh = dmesh.refine(msh, edges, redistribute=True)
+        levels += 1
+    else:
+        raise RuntimeError(f"adapted_mesh: still refining after {MAX_LEVELS} levels")
+    ft = wall_facet_tags(msh, m.half_lengths)
+    tdim = msh.topology.dim
+    info = {"levels": levels, "base_levels": k, "base_cells_per_axis": n,
+            "cells": msh.topology.index_map(tdim).size_global,
+            "vertices": msh.topology.index_map(0).size_global,
+            "seconds": time.perf_counter() - t0}
+    return msh, ft, info
+
+
+def adapted_mesh_from_config(comm, cfg):
+    """The adaptive alternative to meshes.box.mesh_from_config: refined around the
+    configured initial vesicle (analytic distance).  Returns (mesh, facet_tags, info)."""
+    return adapted_mesh(comm, cfg, AnalyticDistance(cfg))
+
+
+def uniform_dofs(cfg) -> dict:
+    """DOFs of the uniformly refined structured mesh with the band's cells everywhere
+    (the adaptive mesh without its band restriction): P1 and P2-vector counts."""
+    m = cfg.mesh
+    k = base_levels(m.h_membrane, m.h_bulk)
+    a0 = BASE_FILL * m.h_membrane * 2**k / MEAN_EDGE[m.dim]
+    n = [int(math.ceil(2 * L / a0 - 1e-9)) * 2**k for L in m.half_lengths]
+    p1 = math.prod(ni + 1 for ni in n)
+    p2 = math.prod(2 * ni + 1 for ni in n) * m.dim
+    return {"P1": p1, "P2_vector": p2}
+
+
+# ---------------------------------------------------------------- monitor / policy
+class BandMonitor:
+    """Is the membrane layer (|φ| < phi_threshold) leaving the refined band?"""
+
+    def __init__(self, cfg, phi_threshold: float = 0.9, size_factor: float = 1.5):
+        self.h = cfg.mesh.h_membrane
+        self.phi_threshold, self.size_factor = phi_threshold, size_factor
+        self.last = {}
+
+    def check(self, state) -> dict:
+        V, msh, comm = state.V, state.mesh, state.comm
+        tdim = msh.topology.dim
+        n_own = msh.topology.index_map(tdim).size_local
+        v, _ = _cell_vertex_coords(msh, owned_only=True)
+        cells = V.dofmap.list.array.reshape(-1, tdim + 1)[:n_own]
+        near = (np.abs(state.phi.x.array[cells]) < self.phi_threshold).any(axis=1)
+        size = _mean_edges(v[near]) if near.any() else np.zeros(0)
+        coarse = size > self.size_factor * self.h
+        out = {
+            "n_coarse_cells": comm.allreduce(int(coarse.sum()), op=MPI.SUM),
+            "max_cell_size": comm.allreduce(float(size.max()) if size.size else 0.0, op=MPI.MAX),
+            "n_membrane_cells": comm.allreduce(int(near.sum()), op=MPI.SUM),
+        }
+        out["fires"] = out["n_coarse_cells"] > 0
+        out["max_cell_size_over_h"] = out["max_cell_size"] / self.h
+        self.last = out
+        return out
+
+
+def needs_remesh(state, cfg, phi_threshold: float = 0.9, size_factor: float = 1.5) -> bool:
+    """True (on every rank) when the membrane reaches cells coarser than size_factor·h_membrane."""
+    r = BandMonitor(cfg, phi_threshold, size_factor).check(state)
+    if r["fires"] and state.comm.rank == 0:
+        log.info("remesh check: step %d, %d membrane cells (|phi| < %g) coarser than %g h_membrane "
+                 "(largest %.2f h)", state.step, r["n_coarse_cells"], phi_threshold, size_factor,
+                 r["max_cell_size_over_h"])
+    return r["fires"]
+
+
+class RemeshPolicy:
+    """Remesh every ``every`` steps (None: never on a schedule) or when the monitor fires
+    (``check=False``: schedule only).  ``due(state)`` is collective."""
+
+    def __init__(self, cfg, every: int | None = None, check: bool = True,
+                 phi_threshold: float = 0.9, size_factor: float = 1.5):
+        self.cfg, self.every, self.check = cfg, every, check
+        self.monitor = BandMonitor(cfg, phi_threshold, size_factor)
+        self.last_step = None
+        self.reason = None
+
+    def due(self, state) -> bool:
+        self.reason = None
+        if self.every and state.step > 0 and state.step % self.every == 0 and state.step != self.last_step:
+            self.reason = f"every {self.every} steps"
+        elif self.check and self.monitor.check(state)["fires"]:
+            r = self.monitor.last
+            self.reason = (f"membrane reached {r['n_coarse_cells']} cells coarser than "
+                           f"{self.monitor.size_factor} h_membrane (largest {r['max_cell_size_over_h']:.2f} h)")
+        if self.reason is not None:
+            self.last_step = state.step
+            if state.comm.rank == 0:
+                log.info("remesh due at step %d: %s", state.step, self.reason)
+        return self.reason is not None
+
+
+# ---------------------------------------------------------------- remesh
+def _dofs(state) -> dict:
+    return {"P1": state.V.dofmap.index_map.size_global,
+            "P2_vector": state.Vu.dofmap.index_map.size_global * state.Vu.dofmap.index_map_bs,
+            "cells": state.mesh.topology.index_map(state.mesh.topology.dim).size_global}
+
+
+def remesh(state, cfg, project_velocity=None, **mesh_kwargs):
+    """New mesh refined around the current membrane, every field moved onto it,
+    ∫φ and ∫ζ_φ c restored (transfer.transfer_state).  Returns the new State; the
+    report is ``new.extras["remesh"]`` (and ``new.extras["transfer"]``)."""
+    comm = state.comm
+    t0 = time.perf_counter()
+    dist = MembraneDistance(state.phi)
+    msh, ft, info = adapted_mesh(comm, cfg, dist, **mesh_kwargs)
+    t_mesh = time.perf_counter() - t0
+    new = transfer_state(state, msh, ft, cfg, project_velocity=project_velocity)
+    tr = new.extras["transfer"]
+    rep = {"dofs_before": _dofs(state), "dofs_after": _dofs(new), "mesh": info,
+           "seconds_mesh": t_mesh, "seconds_total": time.perf_counter() - t0,
+           "rel_change_interpolated": relative_change(tr["before"], tr["interpolated"]),
+           "rel_change_after": relative_change(tr["before"], tr["after"])}
+    new.extras["remesh"] = rep
+    if comm.rank == 0:
+        b, a = tr["before"], tr["after"]
+        log.info("remesh at step %d (t = %g): %d -> %d P1 dofs, %d -> %d cells, %d levels, "
+                 "mesh %.2f s, total %.2f s", state.step, state.t, rep["dofs_before"]["P1"],
+                 rep["dofs_after"]["P1"], rep["dofs_before"]["cells"], rep["dofs_after"]["cells"],
+                 info["levels"], t_mesh, rep["seconds_total"])
+        ri = rep["rel_change_interpolated"]
+        log.info("remesh: int phi %.12g -> %.12g (interp. rel. change %.2e), int zeta c %.12g -> %.12g "
+                 "(%.2e), area %.10g -> %.10g (%.2e); nudged points %d",
+                 b["int_phi"], a["int_phi"], ri["int_phi"], b["int_zeta_c"], a["int_zeta_c"],
+                 ri["int_zeta_c"], b["area"], a["area"], rep["rel_change_after"]["area"],
+                 tr["nudged_P1"]["n_nudged"] + tr["nudged_P2"]["n_nudged"])
+        d = tr.get("divergence", {})
+        if all(k in d for k in ("old", "before", "after")):
+            log.info("remesh: |div u|_L2 old %.3e, transferred %.3e, projected %.3e (weak %.3e -> %.3e)",
+                     d["old"]["div_L2"], d["before"]["div_L2"], d["after"]["div_L2"],
+                     d["before"]["div_weak"], d["after"]["div_weak"])
+    return new
+
+
+__all__ = ["adapted_mesh", "adapted_mesh_from_config", "base_mesh", "wall_facet_tags",
+           "MembraneDistance", "AnalyticDistance", "BandMonitor", "needs_remesh", "RemeshPolicy",
+           "remesh", "uniform_dofs"]

@@ -1,0 +1,225 @@
+"""A mesh that follows the membrane (femvesicle.adapt).
+
+The band criterion is the one of tests/test_meshes.py: cells whose midpoint is within
+band_width of the membrane have edges ≤ 1.5 h_membrane (2D; gmsh's own band meshes
+meet the same bound).  The structured base cells are right triangles (legs a, a, √2a)
+or Kuhn tetrahedra, refined by Plaza bisection, so the band's longest edge is √2 a =
+1.24 h (2D) with a mean edge of 0.99 h (measured).
+"""
+import dataclasses
+import numpy as np
+import pytest
+from dolfinx import mesh as dmesh
+from mpi4py import MPI
+
+from femvesicle import adapt, config, geometry
+from femvesicle.initial import initial_state, phi_profile
+from femvesicle.meshes import box
+
+COMM = MPI.COMM_WORLD
+
+
+def _cfg(dim=2, h=0.05, **extra):
+    if dim == 2:
+        ov = ["mesh.dim=2", f"mesh.h_membrane={h}", "mesh.h_bulk=0.4", "composition.a_ld=0.3"]
+    else:
+        ov = ["mesh.dim=3", "mesh.half_lengths=[1.5,1.5,1.5]", f"mesh.h_membrane={h}", "mesh.h_bulk=0.4",
+              "mesh.band_width=0.2", "composition.a_ld=0.3"]
+    return config.load(overrides=ov + [f"{k}={v}" for k, v in extra.items()])
+
+
+def _distance(vesicle, dim):
+    return lambda x: geometry.signed_distance(x, vesicle, dim)
+
+
+# ---------------------------------------------------------------- the mesh
+@pytest.mark.mpi
+def test_wall_tags():
+    cfg = _cfg()
+    msh, ft, _ = adapt.adapted_mesh_from_config(COMM, cfg)
+    tdim = msh.topology.dim
+    ext = dmesh.exterior_facet_indices(msh.topology)
+    assert np.array_equal(np.sort(ft.indices), np.sort(ext))
+    mid = dmesh.compute_midpoints(msh, tdim - 1, ft.indices)
+    L = cfg.mesh.half_lengths
+    for name, tag in list(box.WALL_TAGS.items())[: 2 * tdim]:
+        axis, sign = "xyz".index(name[0]), (1 if name[1] == "+" else -1)
+        sel = ft.values == tag
+        assert np.allclose(mid[sel, axis], sign * L[axis], atol=1e-12)
+        assert COMM.allreduce(int(sel.sum()), op=MPI.SUM) > 0
+
+
+@pytest.mark.mpi
+def test_band_resolution_initial_2d():
+    cfg = _cfg(h=0.025, **{"mesh.h_bulk": 0.25})
+    msh, _, info = adapt.adapted_mesh_from_config(COMM, cfg)
+    r = box.band_cell_size(msh, _distance(cfg.vesicle, 2), cfg.mesh.band_width)
+    h = cfg.mesh.h_membrane
+    assert r["band_max"] <= 1.5 * h, r
+    assert 0.9 * h <= r["band_mean"] <= 1.1 * h, r
+    assert info["levels"] == info["base_levels"] == 3
+
+
+@pytest.mark.mpi
+def test_remesh_follows_translated_rotated_vesicle():
+    """Move the vesicle (shift (0.25, −0.15), rotate 30°) on the initial band mesh: the
+    monitor fires; the new mesh's band around the *moved* membrane is at h_membrane,
+    the monitor is quiet again, ∫φ and ∫ζ_φ c are kept."""
+    cfg = _cfg()
+    msh, _, ft = box.mesh_from_config(COMM, cfg)
+    st = initial_state(msh, ft, cfg)
+    assert not adapt.needs_remesh(st, cfg)
+    moved = dataclasses.replace(cfg.vesicle, center=(0.25, -0.15), angle_deg=30.0)
+    st.phi.interpolate(lambda x: phi_profile(geometry.signed_distance(x, moved, 2), cfg.interface.eps_phi))
+    mon = adapt.BandMonitor(cfg)
+    assert mon.check(st)["fires"], mon.last
+    new = adapt.remesh(st, cfg)
+    h = cfg.mesh.h_membrane
+    r = box.band_cell_size(new.mesh, _distance(moved, 2), cfg.mesh.band_width)
+    assert r["band_max"] <= 1.5 * h, r
+    assert 0.9 * h <= r["band_mean"] <= 1.1 * h, r
+    assert not mon.check(new)["fires"], mon.last
+    assert mon.last["max_cell_size_over_h"] <= 1.0 + 1e-12
+    rep = new.extras["remesh"]
+    assert rep["rel_change_after"]["int_phi"] <= 1e-10
+    assert rep["rel_change_after"]["int_zeta_c"] <= 1e-10
+    # the new mesh's band moved: the old band around the initial membrane is coarse now
+    old_band = box.band_cell_size(new.mesh, _distance(cfg.vesicle, 2), cfg.mesh.band_width)
+    assert old_band["band_max"] > 3 * h
+
+
+def test_remesh_3d_small():
+    """A small 3D remesh from the gmsh band mesh (sphere r = 0.8 moved by (0.3, 0, −0.2);
+    h = 0.15, ε = 0.075, band 0.3): the monitor fires, the new band has mean edge ≈ h,
+    the monitor is quiet after, conservation restored.  (A sphere: the exact ellipsoid
+    distance costs seconds per evaluation in 3D.)"""
+    cfg = _cfg(dim=3, h=0.15, **{"interface.eps_phi": 0.075, "mesh.band_width": 0.3, "mesh.h_bulk": 0.6,
+                                 "vesicle.shape": "'sphere'", "vesicle.radius": 0.8,
+                                 "composition.init": "'uniform'"})
+    msh, _, ft = box.mesh_from_config(COMM, cfg)
+    st = initial_state(msh, ft, cfg)
+    assert not adapt.needs_remesh(st, cfg)
+    moved = dataclasses.replace(cfg.vesicle, center=(0.3, 0.0, -0.2))
+    st.phi.interpolate(lambda x: phi_profile(geometry.signed_distance(x, moved, 3), cfg.interface.eps_phi))
+    assert adapt.needs_remesh(st, cfg)
+    new = adapt.remesh(st, cfg)
+    h = cfg.mesh.h_membrane
+    r = box.band_cell_size(new.mesh, _distance(moved, 3), cfg.mesh.band_width)
+    # 3D: Kuhn tetrahedra (edges a, √2a, √3a) and their Plaza children: longest √3a =
+    # 1.37 h at mean edge h; test_meshes.py allows 1.8 h for gmsh's 3D band.
+    assert r["band_max"] <= 1.5 * h, r
+    assert 0.85 * h <= r["band_mean"] <= 1.1 * h, r
+    assert not adapt.needs_remesh(new, cfg)
+    rep = new.extras["remesh"]
+    assert rep["rel_change_after"]["int_phi"] <= 1e-10
+    assert rep["rel_change_after"]["int_zeta_c"] <= 1e-10
+
+
+# ---------------------------------------------------------------- cost
+@pytest.mark.mpi
+def test_dofs_against_uniform_2d():
+    """Adaptive vs uniform at the same h_membrane (default 2D config: h = 0.025,
+    h_bulk = 0.25, band 0.3, ellipse 1 × 0.7 in [−2, 2]²).  Uniform: the same structured
+    cells everywhere (exact count) and gmsh's uniform mesh.  Measured: adaptive 9514
+    vertices, structured uniform 34225 (3.6×), gmsh uniform 29.9k (3.1×), gmsh band
+    8414.  The band (area ≈ 3.3 of 16) caps any band mesh at ~4.8× here."""
+    cfg = _cfg(h=0.025, **{"mesh.h_bulk": 0.25})
+    msh, _, info = adapt.adapted_mesh_from_config(COMM, cfg)
+    uni = adapt.uniform_dofs(cfg)
+    umsh, _, _ = box.build_box_mesh(COMM, 2, cfg.mesh.half_lengths, cfg.mesh.h_membrane, cfg.mesh.h_bulk,
+                                    cfg.mesh.band_width, refine="uniform")
+    n_gmsh = umsh.topology.index_map(0).size_global
+    ratio, ratio_gmsh = uni["P1"] / info["vertices"], n_gmsh / info["vertices"]
+    if COMM.rank == 0:
+        print(f"2D: adaptive {info['vertices']} P1 dofs, structured uniform {uni['P1']} ({ratio:.2f}x), "
+              f"gmsh uniform {n_gmsh} ({ratio_gmsh:.2f}x)")
+    assert ratio >= 3.0 and ratio_gmsh >= 2.5, (ratio, ratio_gmsh)
+
+
+def test_dofs_against_uniform_3d():
+    """Small 3D: [−1.5, 1.5]³, h = 0.1, h_bulk = 0.4, band 0.2, ellipsoid 1 × 0.7 × 0.7.
+    Measured: adaptive 25.0k vertices vs structured uniform 68.9k (2.75×); the band is
+    thin here (2 cells each side), so the graded transition costs relatively more."""
+    cfg = _cfg(dim=3, h=0.1)
+    msh, _, info = adapt.adapted_mesh_from_config(COMM, cfg)
+    uni = adapt.uniform_dofs(cfg)
+    ratio = uni["P1"] / info["vertices"]
+    print(f"3D: adaptive {info['vertices']} P1 dofs, structured uniform {uni['P1']} ({ratio:.2f}x), "
+          f"P2 velocity {uni['P2_vector']} uniform")
+    assert ratio >= 2.5, ratio
+    r = box.band_cell_size(msh, _distance(cfg.vesicle, 3), cfg.mesh.band_width)
+    assert r["band_max"] <= 1.5 * cfg.mesh.h_membrane, r
+
+
+# ---------------------------------------------------------------- policy
+@pytest.mark.mpi
+def test_policy_every_k_and_on_check():
+    cfg = _cfg()
+    msh, _, ft = adapt.adapted_mesh_from_config(COMM, cfg)
+    st = initial_state(msh, ft, cfg)
+    pol = adapt.RemeshPolicy(cfg, every=5)
+    due = []
+    for step in range(0, 12):
+        st.step = step
+        due.append(pol.due(st))
+    assert [s for s, d in enumerate(due) if d] == [5, 10]
+    pol = adapt.RemeshPolicy(cfg, every=None)
+    st.step = 3
+    assert not pol.due(st)
+    moved = dataclasses.replace(cfg.vesicle, center=(0.5, 0.0))
+    st.phi.interpolate(lambda x: phi_profile(geometry.signed_distance(x, moved, 2), cfg.interface.eps_phi))
+    assert pol.due(st) and "coarser" in pol.reason
+    assert not adapt.RemeshPolicy(cfg, every=None, check=False).due(st)
+
+
+@pytest.mark.mpi
+def test_monitor_threshold_tracks_shift():
+    """The monitor fires once |φ| < 0.9 (|d| < 2.08 ε = 0.104) reaches cells coarser
+    than 1.5 h.  The h-cells reach beyond the band (0.3) by the half-cell margins of
+    the levels and Plaza's closure: the outermost h-cells lie 0.36–0.45 from the
+    membrane (measured), so shifts ≤ 0.3 are quiet and shifts ≥ 0.4 fire."""
+    cfg = _cfg()
+    msh, _, ft = adapt.adapted_mesh_from_config(COMM, cfg)
+    st = initial_state(msh, ft, cfg)
+    fires = {}
+    for s in (0.0, 0.1, 0.2, 0.3, 0.4, 0.6):
+        moved = dataclasses.replace(cfg.vesicle, center=(s, 0.0))
+        st.phi.interpolate(lambda x: phi_profile(geometry.signed_distance(x, moved, 2), cfg.interface.eps_phi))
+        fires[s] = adapt.needs_remesh(st, cfg)
+    assert fires == {0.0: False, 0.1: False, 0.2: False, 0.3: False, 0.4: True, 0.6: True}, fires
+
+
+# ---------------------------------------------------------------- 1 rank vs 2 ranks
+def _gathered(f):
+    """(coords, values) of the owned dofs on all ranks, sorted by coordinates."""
+    V = f.function_space
+    n = V.dofmap.index_map.size_local
+    bs = V.dofmap.index_map_bs
+    X = np.vstack(V.mesh.comm.allgather(V.tabulate_dof_coordinates()[:n]))
+    v = np.vstack(V.mesh.comm.allgather(f.x.array[: n * bs].reshape(n, bs)))
+    o = np.lexsort(np.round(X, 10).T[::-1])
+    return X[o], v[o]
+
+
+@pytest.mark.mpi
+def test_remesh_same_on_any_number_of_ranks():
+    """remesh of a moved vesicle on COMM_WORLD and on COMM_SELF: the same mesh, the same
+    conserved quantities (1e-12 relative) and the same φ, c at the same coordinates.
+    Under mpirun -n 2 this compares 2 ranks with 1."""
+    cfg = _cfg()
+    moved = dataclasses.replace(cfg.vesicle, center=(0.25, -0.15), angle_deg=30.0)
+    res = {}
+    for name, comm in (("self", MPI.COMM_SELF), ("world", COMM)):
+        msh, _, ft = box.mesh_from_config(comm, cfg)
+        st = initial_state(msh, ft, cfg)
+        st.phi.interpolate(lambda x: phi_profile(geometry.signed_distance(x, moved, 2), cfg.interface.eps_phi))
+        new = adapt.remesh(st, cfg)
+        res[name] = (new.extras, _gathered(new.phi), _gathered(new.c))
+    (es, *fs), (ew, *fw) = res["self"], res["world"]
+    assert es["remesh"]["dofs_after"] == ew["remesh"]["dofs_after"]
+    for stage in ("before", "interpolated", "after"):
+        for k, v in es["transfer"][stage].items():
+            assert abs(v - ew["transfer"][stage][k]) <= 1e-12 * abs(v), (stage, k)
+    for (Xs, vs), (Xw, vw) in zip(fs, fw):
+        assert Xs.shape == Xw.shape and np.abs(Xs - Xw).max() <= 1e-12
+        assert np.abs(vs - vw).max() <= 1e-12
