@@ -39,6 +39,8 @@ class MeshConfig:
     h_bulk: float = 0.25  # cell size far from the membrane
     band_width: float | None = None  # half-width of the refined band; default 6 eps_phi
     refine: str = "band"  # "band" (refined shell) or "uniform" (h_membrane everywhere)
+    adapt: bool = False  # re-mesh around the current membrane when it nears the band's edge
+    remesh_every: int = 0  # with adapt: also re-mesh every this many steps (0: only on the band check)
     degree: int = 1  # Lagrange degree of the scalar phase-field fields (phi, omega, g, c, omega_c, lam)
 
 
@@ -264,6 +266,7 @@ def validate(cfg: Config) -> None:
     _check(m.h_membrane > 0, f"mesh.h_membrane = {m.h_membrane} must be > 0")
     _check(m.h_bulk >= m.h_membrane, f"mesh.h_bulk = {m.h_bulk} must be >= mesh.h_membrane = {m.h_membrane}")
     _check(m.band_width > 0, f"mesh.band_width = {m.band_width} must be > 0")
+    _check(m.remesh_every >= 0, f"mesh.remesh_every = {m.remesh_every} must be >= 0")
     _check(m.degree in (1, 2), f"mesh.degree = {m.degree} must be 1 or 2")
     _check(m.h_membrane <= 2 * i.eps_phi,
            f"mesh.h_membrane = {m.h_membrane} must be <= 2 * interface.eps_phi = {2 * i.eps_phi} to resolve the membrane")

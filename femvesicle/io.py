@@ -62,13 +62,14 @@ def setup_logging(comm, quiet: bool = False, logfile: Path | None = None) -> log
 
 def check_output_dir(comm, out: Path, overwrite: bool) -> None:
     """Raise OutputError on every rank if ``out`` cannot hold this run. Writes nothing
-    except creating the (empty) folder and removing a probe file."""
+    except creating the (empty) folder and removing a probe file; with ``overwrite``
+    it removes an earlier run's files."""
     msg = None
     if comm.rank == 0:
         try:
             if out.exists() and not out.is_dir():
                 raise OutputError(f"output folder {out} exists and is not a folder")
-            old = [f for f in RUN_FILES if (out / f).exists()]
+            old = [f for f in RUN_FILES if (out / f).exists()] + sorted(p.name for p in out.glob("fields_*.xdmf"))
             if old and not overwrite:
                 raise OutputError(f"output folder {out} already holds a run ({', '.join(old)}); "
                                   f"choose another --out or pass --overwrite")
@@ -76,6 +77,10 @@ def check_output_dir(comm, out: Path, overwrite: bool) -> None:
             probe = out / ".femvesicle-write-probe"
             probe.write_text("")
             probe.unlink()
+            if overwrite:  # asked for: the earlier run's files go before this run logs anything
+                for f in [*RUN_FILES, *(p.name for p in out.glob("fields_*.*"))]:
+                    if (out / f).exists():
+                        (out / f).unlink()
         except OutputError as e:
             msg = str(e)
         except OSError as e:
@@ -91,9 +96,6 @@ class RunWriter:
     def __init__(self, comm, out: Path, cfg, mesh, overwrite: bool = False, xdmf: bool = True):
         self.comm, self.out, self.cfg = comm, Path(out), cfg
         if comm.rank == 0:
-            for f in RUN_FILES:
-                if overwrite and (self.out / f).exists():
-                    (self.out / f).unlink()
             (self.out / "config.toml").write_text(cfg.to_toml())
             self._csv_file = open(self.out / "diagnostics.csv", "w", newline="")
             self._csv = csv.DictWriter(self._csv_file, fieldnames=COLUMNS)
@@ -101,13 +103,29 @@ class RunWriter:
             self._csv_file.flush()
         comm.barrier()
         self._xdmf = None
-        if xdmf:
-            self._xdmf = io.XDMFFile(comm, str(self.out / "fields.xdmf"), "w")
+        self._want_xdmf = xdmf
+        self._meshes = 0
+        self._open_xdmf(mesh)
+
+    def _open_xdmf(self, mesh) -> None:
+        """fields.xdmf for the first mesh; fields_<k>.xdmf after the k-th re-mesh
+        (an XDMF time series holds one mesh)."""
+        if self._xdmf is not None:
+            self._xdmf.close()
+            self._xdmf = None
+        if self._want_xdmf:
+            name = "fields.xdmf" if self._meshes == 0 else f"fields_{self._meshes:03d}.xdmf"
+            self._meshes += 1
+            self._xdmf = io.XDMFFile(self.comm, str(self.out / name), "w")
             self._xdmf.write_mesh(mesh)
             self._Vu1 = fem.VectorFunctionSpace(mesh, ("Lagrange", 1))
             self._u1 = fem.Function(self._Vu1, name="u")
             self._V1 = None  # P1 scalar space for P2 fields, made on the first write
             self._p1 = {}  # name -> P1 output function
+
+    def new_mesh(self, mesh) -> None:
+        """Continue the field output on a new mesh (after re-meshing)."""
+        self._open_xdmf(mesh)
 
     def write_row(self, row: dict) -> None:
         if self.comm.rank == 0:

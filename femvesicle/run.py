@@ -67,35 +67,65 @@ def run(cfg=None, out: str | Path | None = None, quiet: bool = False, overwrite:
     from femvesicle.meshes.box import mesh_from_config
 
     mesh, _, facet_tags = mesh_from_config(comm, cfg)
-    state = initial_state(mesh, facet_tags, cfg)
-    diag = Diagnostics(state, cfg)
-    rows = []
+    run = _Run(initial_state(mesh, facet_tags, cfg), cfg)
     with RunWriter(comm, out, cfg, mesh, overwrite=overwrite, xdmf=cfg.output.xdmf) as writer:
-        def output():
-            row = diag.row(state)
-            rows.append(row)
-            writer.write_row(row)
-            writer.write_fields(state)
-            return row
-
-        row = output()
+        row = run.output(writer)
         logger.info("t = 0: volume %.6g, area %.6g, reduced volume %.4f, theta %.2f deg, a_ld %.4f, "
                     "E_total %.6g", row["volume"], row["area"], row["reduced_volume"], row["theta_deg"],
                     row["a_ld"], row["E_total"])
         if run_mode(cfg) != "setup":
-            steps = make_stepper(state, cfg)
+            run.start()
             dt, n = cfg.time.dt, max(1, math.ceil(cfg.time.t_end / cfg.time.dt - 1e-9))
             with Progress(comm, cfg.time.t_end, quiet) as bar:
                 for k in range(1, n + 1):
-                    steps.advance(dt)
+                    run.steps.advance(dt)
+                    state = run.state
                     if not state.all_finite():  # steps refuse NaN solves; this guards the rest
                         raise SolverError(f"non-finite fields after step {k} (t = {k * dt:.6g}); "
                                           f"nothing of this step was written; reduce time.dt")
                     state.step, state.t = k, k * dt
+                    if run.policy is not None and run.policy.due(state):
+                        run.remesh(writer)
                     if k % cfg.output.every == 0 or k == n:
-                        row = output()
-                        bar.update(state.t, dt, row)
+                        bar.update(state.t, dt, run.output(writer))
                     else:
                         bar.update(state.t, dt)
-    logger.info("done: %d output rows in %s", len(rows), out)
-    return RunResult(out=out, rows=rows, state=state)
+    logger.info("done: %d output rows in %s", len(run.rows), out)
+    return RunResult(out=out, rows=run.rows, state=run.state)
+
+
+class _Run:
+    """What a run rebuilds after re-meshing: the state, its steps and diagnostics."""
+
+    def __init__(self, state, cfg):
+        self.state, self.cfg, self.rows = state, cfg, []
+        self.diag = Diagnostics(state, cfg)
+        self.steps = None
+        self.policy = None
+        if cfg.mesh.adapt:
+            from femvesicle.adapt import RemeshPolicy
+
+            self.policy = RemeshPolicy(cfg, every=cfg.mesh.remesh_every or None)
+
+    def start(self) -> None:
+        self.steps = make_stepper(self.state, self.cfg)
+
+    def output(self, writer) -> dict:
+        row = self.diag.row(self.state)
+        self.rows.append(row)
+        writer.write_row(row)
+        writer.write_fields(self.state)
+        return row
+
+    def remesh(self, writer) -> None:
+        """Refine around the current membrane, move every field (∫φ, ∫ζ_φ c restored),
+        rebuild the steps; the field output continues in fields_<k>.xdmf."""
+        from femvesicle.adapt import remesh
+
+        # Our own divergence-free projection imposes Dirichlet values on every wall:
+        # with periodic walls the next fluid step's projection does that job instead.
+        project = False if self.cfg.physics.boundary == "walls_periodic" else None
+        self.state = remesh(self.state, self.cfg, project_velocity=project)
+        self.diag = Diagnostics(self.state, self.cfg)
+        self.steps = make_stepper(self.state, self.cfg)
+        writer.new_mesh(self.state.mesh)

@@ -173,3 +173,19 @@ def test_fixed_membrane_run_coarsens(tmp_path):
     assert np.all(np.diff(d["E_line"]) < 0) and d["n_ld_domains"][-1] < d["n_ld_domains"][0]
     assert np.all(d["volume"] == d["volume"][0])  # φ is held
     assert np.abs(d["a_ld"] / d["a_ld"][0] - 1).max() < 1e-9
+
+
+@pytest.mark.mpi
+def test_adaptive_run_conserves_across_remesh(shared_tmp):
+    """mesh.adapt with a schedule: the run re-meshes, writes fields_001.xdmf, and ∫φ
+    (the volume column) and ∫ζ_φ c are carried across to 1e-10 relative."""
+    out = shared_tmp / "adapt"
+    # a_ld = 0.7: ∫ζ_φ c is far from 0, so its relative change means something
+    cfg = config.load(overrides=FAST + ["mesh.adapt=true", "mesh.remesh_every=2", "time.t_end=0.04",
+                                        "time.dt=0.01", "output.every=1", "composition.a_ld=0.7"])
+    res = run(cfg, out=out, quiet=True)
+    d = read_csv(out / "diagnostics.csv")
+    assert (out / "fields_001.xdmf").is_file() and (out / "run.log").is_file()
+    assert np.abs(d["volume"] / d["volume"][0] - 1).max() < 1e-10
+    rep = res.state.extras["remesh"]
+    assert rep["rel_change_after"]["int_zeta_c"] < 1e-10 and rep["rel_change_after"]["int_phi"] < 1e-10
