@@ -107,6 +107,7 @@ class SolverConfig:
     membrane: str = "direct"  # direct (MUMPS) or iterative
     composition: str = "direct"
     pressure_update: str = "incremental"  # the paper's p += p~, or "rotational" (docs/fluid.md)
+    fluid: str = "iterative"  # tentative velocity: CG + BoomerAMG, or "direct" (MUMPS, reused)
 
 
 @dataclass(frozen=True)
@@ -146,6 +147,7 @@ CHOICES = {
     ("physics", "flow"): ("none", "quiescent", "shear"),
     ("physics", "boundary"): ("box_shear", "walls_periodic"),
     ("solver", "pressure_update"): ("incremental", "rotational"),
+    ("solver", "fluid"): ("iterative", "direct"),
     ("solver", "membrane"): ("direct", "iterative"),
     ("solver", "composition"): ("direct", "iterative"),
 }

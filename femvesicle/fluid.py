@@ -43,7 +43,7 @@ from femvesicle.boundary import FluidBoundary, fluid_boundary
 from femvesicle.forms import fluid as forms
 from femvesicle.forms.energy import mu
 from femvesicle.forms.inextensibility import inextensibility
-from femvesicle.solvers import make_ksp, solve
+from femvesicle.solvers import DIRECT, make_ksp, solve
 
 log = logging.getLogger("femvesicle")
 
@@ -194,7 +194,10 @@ class FluidStep:
         self._phi_on_p = state.phi if V is Vp else fem.Function(Vp, name="phi_P1")  # μ(φ) at p's nodes
         comm = mesh.comm
         amg = dict(AMG, **(AMG_3D if state.dim == 3 else {}))
-        self._ksp_u = make_ksp(comm, "velocity_", amg, self._A_u)
+        # "direct": one MUMPS factorization, reused while the matrix is constant
+        # (μ_in = μ_out, fixed Δt) — in 2D ~10× cheaper per step than BoomerAMG on P2.
+        vel = DIRECT if cfg.solver.fluid == "direct" else amg
+        self._ksp_u = make_ksp(comm, "velocity_", vel, self._A_u)
         self._ksp_p = make_ksp(comm, "pressure_", amg, self._A_p)
         self._ksp_m = make_ksp(comm, "update_", MASS, self._M)
         self.iterations = {}

@@ -517,3 +517,24 @@ def test_failed_solve_leaves_state_untouched():
     assert np.array_equal(st.u.x.array, before)
     assert st.all_finite()
     fl.destroy()
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("kind", KINDS)
+def test_direct_velocity_solver_matches_iterative(kind):
+    """solver.fluid = "direct" (MUMPS, reused) gives the iterative solution to solver tolerance,
+    also after a Δt change forces a refactorization."""
+    res = {}
+    for solver in ("iterative", "direct"):
+        msh, ft = tagged_box(8)
+        st = fluid_only_state(msh, ft)
+        cfg = cfg_for().replace(solver={"fluid": solver})
+        fl = FluidStep(st, cfg, boundary=kind)
+        st.u.interpolate(lambda x: np.stack([x[1] + 0.1 * np.sin(np.pi * x[1]) * np.cos(np.pi * x[0]),
+                                             np.zeros_like(x[0])]))
+        for dt in (1e-3, 1e-3, 5e-4):
+            fl.advance(dt)
+        res[solver] = st.u.x.array.copy()
+        fl.destroy()
+    scale = np.abs(res["iterative"]).max()
+    assert COMM.allreduce(np.abs(res["direct"] - res["iterative"]).max(), op=MPI.MAX) < 1e-8 * scale
