@@ -87,3 +87,13 @@ def test_bad_override():
 def test_missing_file():
     with pytest.raises(ConfigError, match="does not exist"):
         config.load("/nonexistent/x.toml")
+
+
+def test_shipped_configs_load():
+    """Every configuration in configs/ and the built-in default is valid."""
+    from pathlib import Path
+
+    files = sorted((Path(__file__).parents[1] / "configs").glob("*.toml")) + [config.DEFAULT_RUN]
+    assert len(files) >= 9
+    for f in files:
+        config.load(f)
