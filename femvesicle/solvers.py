@@ -26,8 +26,8 @@ def has_mumps() -> bool:
     return PETSc.Sys.hasExternalPackage("mumps")
 
 
-#: (prefix, key) of every option make_ksp set as a default, not given by the user.
-_DEFAULTED: set[tuple[str, str]] = set()
+#: (prefix, key) -> value string of every option make_ksp set as a default.
+_DEFAULTED: dict[tuple[str, str], str] = {}
 
 
 def make_ksp(comm, prefix: str, defaults: dict, A: PETSc.Mat | None = None) -> PETSc.KSP:
@@ -39,13 +39,18 @@ def make_ksp(comm, prefix: str, defaults: dict, A: PETSc.Mat | None = None) -> P
     later KSP with the same prefix replaces them, and drops those it does not set,
     instead of mistaking them for user options."""
     opts = PETSc.Options()
-    for pk in [pk for pk in _DEFAULTED if pk[0] == prefix and pk[1] not in defaults]:
-        opts.delValue(pk[0] + pk[1])
-        _DEFAULTED.discard(pk)
+    for pk, value in list(_DEFAULTED.items()):
+        if pk[0] != prefix:
+            continue
+        if opts.getString(pk[0] + pk[1], None) != value:
+            del _DEFAULTED[pk]  # the user set it since: theirs now
+        elif pk[1] not in defaults:
+            opts.delValue(pk[0] + pk[1])
+            del _DEFAULTED[pk]
     for key, value in defaults.items():
         if (prefix, key) in _DEFAULTED or not opts.hasName(prefix + key):
             opts.setValue(prefix + key, value)
-            _DEFAULTED.add((prefix, key))
+            _DEFAULTED[(prefix, key)] = opts.getString(prefix + key)
     ksp = PETSc.KSP().create(comm)
     ksp.setOptionsPrefix(prefix)
     if A is not None:
