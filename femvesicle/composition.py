@@ -244,8 +244,8 @@ def project_omega(state, cfg) -> None:
 
 
 class FixedMembraneComposition:
-    """Stepper for ``physics.fix_membrane = true``: φ held, u ≡ 0, ω the projection
-    of the fixed φ; ``advance(dt)`` is one composition step."""
+    """Stepper for ``physics.fix_membrane = true``: φ held, u ≡ 0, ω that of the
+    initial analytic profile (initial.set_omega); ``advance(dt)`` is one composition step."""
 
     def __init__(self, state, cfg):
         state.u.x.array[:] = 0.0
