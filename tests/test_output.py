@@ -189,3 +189,22 @@ def test_adaptive_run_conserves_across_remesh(shared_tmp):
     assert np.abs(d["volume"] / d["volume"][0] - 1).max() < 1e-10
     rep = res.state.extras["remesh"]
     assert rep["rel_change_after"]["int_zeta_c"] < 1e-10 and rep["rel_change_after"]["int_phi"] < 1e-10
+
+
+@pytest.mark.mpi
+def test_diagnostics_independent_of_rank_count(shared_tmp):
+    """The same fixed-mesh no-flow run on all ranks and on one rank alone gives the same
+    diagnostics CSV to 1e-8 relative (only solver round-off differs)."""
+    comm = MPI.COMM_WORLD
+    over = FAST + ["time.t_end=0.04", "time.dt=0.01", "output.every=2", "composition.a_ld=0.6",
+                   "physics.kappa_B=0.5", "vesicle.angle_deg=20"]
+    cfg = config.load(overrides=over)
+    run(cfg, out=shared_tmp / "all_ranks", quiet=True)
+    if comm.rank == 0:
+        run(cfg, out=shared_tmp / "one_rank", quiet=True, comm=MPI.COMM_SELF)
+    comm.barrier()
+    a = read_csv(shared_tmp / "all_ranks" / "diagnostics.csv")
+    b = read_csv(shared_tmp / "one_rank" / "diagnostics.csv")
+    for k in COLUMNS:
+        scale = max(np.abs(b[k]).max(), 1e-12)
+        assert np.abs(a[k] - b[k]).max() <= 1e-8 * scale, (k, a[k], b[k])
