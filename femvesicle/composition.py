@@ -48,6 +48,7 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 import dolfinx.fem.petsc  # noqa: F401  (fem.petsc)
+from femvesicle.boundary import ConstrainedSpace
 from femvesicle.forms import energy as E
 from femvesicle.forms.composition import composition_forms
 from femvesicle.solvers import DIRECT, SolverError, make_ksp, solve
@@ -130,6 +131,8 @@ class CompositionStep:
         else:  # MPC layout (more ghosts than W): solve into _x, then copy into w
             self.A = self.space.matrix(self.a)
             self.b, self._x = self.space.new_vector(), self.space.new_vector()
+        # plain dolfinx assembly for box_shear, MPC-reduced for walls_periodic
+        self._assembler = self.space if self.space is not None else ConstrainedSpace(self.W)
         self._map_c = _sub_map(state.V, self.W, 0)
         self._map_w = _sub_map(state.V, self.W, 1)
 
@@ -165,17 +168,8 @@ class CompositionStep:
     def assemble(self, dt: float) -> None:
         """Assemble A and b for a step of length dt into the existing Mat and Vec."""
         self.dt.value = dt
-        if self.space is not None:
-            self.space.matrix(self.a, A=self.A)
-            self.space.rhs(self.L, self.b)
-            return
-        self.A.zeroEntries()
-        fem.petsc.assemble_matrix(self.A, self.a)
-        self.A.assemble()
-        with self.b.localForm() as loc:
-            loc.set(0.0)
-        fem.petsc.assemble_vector(self.b, self.L)
-        self.b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+        self._assembler.matrix(self.a, A=self.A)
+        self._assembler.rhs(self.L, self.b)
 
     def _load_guess(self) -> None:
         """The state's c, ω_c as the initial guess (iterative mode)."""

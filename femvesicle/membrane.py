@@ -241,6 +241,8 @@ class MembraneStep:
         else:  # MPC layout (more ghosts than W): solve into _x, then copy into w
             self.A = self.space.matrix(self._a)
             self.rhs, self._x = self.space.new_vector(), self.space.new_vector()
+        # plain dolfinx assembly for box_shear, MPC-reduced for walls_periodic
+        self._assembler = self.space if self.space is not None else ConstrainedSpace(self.W)
         if math.isnan(state.S0):
             state.S0 = self.area()
 
@@ -292,17 +294,8 @@ class MembraneStep:
                         S_new / s.S0 - 1, scale, float(self.dt.value))
 
     def _assemble(self) -> None:
-        if self.space is not None:
-            self.space.matrix(self._a, A=self.A)
-            self.space.rhs(self._L, self.rhs)
-            return
-        self.A.zeroEntries()
-        fem.petsc.assemble_matrix(self.A, self._a)
-        self.A.assemble()
-        with self.rhs.localForm() as loc:
-            loc.set(0.0)
-        fem.petsc.assemble_vector(self.rhs, self._L)
-        self.rhs.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+        self._assembler.matrix(self._a, A=self.A)
+        self._assembler.rhs(self._L, self.rhs)
 
     def _solve(self) -> None:
         if not self.iterative:
