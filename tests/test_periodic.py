@@ -156,9 +156,14 @@ def test_vesicle_across_the_periodic_face_relaxes_as_the_centred_one():
     for rows in (rows0, rows1):  # measured <= 7e-15
         assert rel_drift(rows, "phi_integral") < 1e-10
         assert rel_drift(rows, "zc") < 1e-10
-    for name in FIELDS:  # measured: relative <= 1e-11 (g)
+    # Serially the two runs are the same system up to a permutation: measured relative
+    # <= 1e-11 (g). On several ranks the shifted vesicle lands in other partitions, so MUMPS
+    # orders and sums differently; round-off (1e-16) amplified by the sixth-order system's
+    # condition number (~(L/h)^6 ~ 1e8 here) gave up to 1.6e-10 relative (g, 2 ranks).
+    rtol = 1e-10 if COMM.size == 1 else 1e-8
+    for name in FIELDS:
         d, scale = shift_mismatch(getattr(st0, name), getattr(st1, name), L, L, N2)
-        assert d <= 1e-10 * scale, (name, d, scale)
+        assert d <= rtol * scale, (name, d, scale)
         assert periodic_mismatch(getattr(st1, name), 0, L) <= 1e-12 * scale, name
 
     # Control: no-flux at x = ±1 cuts the crossing vesicle (bending differs by 5e-4 relative).
