@@ -12,6 +12,12 @@ same terms the split steps differentiate, so what is plotted is what is modelled
 - E_bend = (1/Ca)∫κ(c)ω²/(2ε_φ), E_surf, E_line, E_area, E_kin = Re∫½|u|²,
   E_total their sum; E_bend_sharp = ∫κ(c)ω²/(2ε_φ η) (Helfrich units: 8πκ for
   a sphere);
+- ld_angle_deg: angle of the l_d centroid ∫ζ_φ(1+c)/2 x / ∫ζ_φ(1+c)/2 about the
+  vesicle centroid, in the shear plane, from x toward y (2D) / z (3D), in (−180, 180]
+  (NaN when the l_d phase is absent or centred): a passive l_d patch marks membrane
+  material, so its steady decrease at a steady theta_deg is tank treading;
+- surface_divergence = (∫ζ_φ (P:∇u)² / ∫ζ_φ)^½, the RMS rate of membrane stretching
+  (P:∇u = ∇_Γ·u, forms.inextensibility), which local inextensibility (λ) suppresses;
 - n_ld_domains, n_lo_domains: connected components of c > 0 / c < 0 among the
   nodes of V (P1: mesh vertices; P2: vertices and edge midpoints) on the membrane
   (|φ| < band), gathered on rank 0.
@@ -22,14 +28,17 @@ import math
 
 import numpy as np
 import ufl
+
 from dolfinx import fem
 from mpi4py import MPI
 
 from femvesicle.forms import energy as E
+from femvesicle.forms.inextensibility import surface_divergence
 
 COLUMNS = ("t", "volume", "area", "reduced_volume", "theta_deg", "a_ld", "perimeter",
            "E_bend", "E_surf", "E_line", "E_area", "E_kin", "E_total",
-           "n_ld_domains", "n_lo_domains", "E_bend_sharp")
+           "n_ld_domains", "n_lo_domains", "E_bend_sharp", "ld_angle_deg",
+           "surface_divergence")
 
 
 def reduced_volume(V: float, S: float, dim: int) -> float:
@@ -96,6 +105,18 @@ def count_domains(state, sign: int, band: float = 0.8, min_size: int = 1) -> int
     return comm.bcast(count, root=0)
 
 
+def ld_angle_deg(q: dict, m: np.ndarray, Vol: float, S: float, dim: int) -> float:
+    """Angle (degrees, (−180, 180]) of the l_d centroid about the vesicle centroid m."""
+    j = 1 if dim == 2 else 2
+    if q["ld"] <= 1e-6 * S:
+        return float("nan")
+    r = np.array([q[f"ld{a}"] / q["ld"] - m[a] for a in range(dim)])
+    size = (Vol if dim == 2 else Vol ** (2 / 3)) ** 0.5
+    if math.hypot(r[0], r[j]) <= 1e-3 * size:  # symmetric patterns (two caps, rings)
+        return float("nan")
+    return math.degrees(math.atan2(r[j], r[0]))
+
+
 class Diagnostics:
     """Compiles the diagnostic integrals once for a State; ``row(state)`` evaluates them."""
 
@@ -119,9 +140,11 @@ class Diagnostics:
             "E_surf": E.surface_energy(phi, c, p, i.eps_phi) * dx,
             "E_line": E.line_energy(phi, c, p, i.eps_phi, i.eps_c) * dx,
             "E_kin": p.Re * E.kinetic_energy(u) * dx,
+            "div_s2": z * surface_divergence(u, phi) ** 2 * dx,
         }
         for a in range(self.dim):
             forms[f"m{a}"] = H * x[a] * dx
+            forms[f"ld{a}"] = z * (1 + c) / 2 * x[a] * dx
             for b in range(a, self.dim):
                 forms[f"M{a}{b}"] = H * x[a] * x[b] * dx
         self._forms = {k: fem.form(f) for k, f in forms.items()}
@@ -161,5 +184,7 @@ class Diagnostics:
             "n_ld_domains": count_domains(state, +1),
             "n_lo_domains": count_domains(state, -1),
             "E_bend_sharp": q["E_bend_sharp"],
+            "ld_angle_deg": ld_angle_deg(q, m, Vol, S, d),
+            "surface_divergence": math.sqrt(max(q["div_s2"], 0.0) / S),
         }
         return row

@@ -283,8 +283,12 @@ class MembraneStep:
         d_tau = area_tension(S_new, s.S0, p.M_s) - float(self.tau.value)
         d_prev, self._d_tau = self._d_tau, d_tau
         scale = p.Cs * min(1.0, p.sigma_S)
-        growing = d_tau * d_prev < 0 and abs(d_tau) > abs(d_prev) > 1e-3 * scale
-        if (abs(d_tau) > 2 * scale or growing) and s.step - self._warned_at > 100:
+        # without surface tension (Cs = 0) no sign flip of b^n to guard; an oscillation
+        # counts from a change of 1e-6 in S/S0
+        floor = 1e-3 * scale if scale > 0 else 1e-6 * p.M_s
+        growing = d_tau * d_prev < 0 and abs(d_tau) > abs(d_prev) > floor
+        flips = scale > 0 and abs(d_tau) > 2 * scale
+        if (flips or growing) and s.step - self._warned_at > 100:
             self._warned_at = s.step  # at most one warning per 100 steps
             log.warning("membrane: the explicit area tension tau = M_s (S - S0)/S0 changed by %.3g in one "
                         "step (%s; S/S0 - 1 = %.3g, surface tension Cs min(sigma) = %.3g): the explicit "
