@@ -8,7 +8,16 @@ Run-loop API (the steps hold forms on the old State, so rebuild them afterwards)
         state = adapt.remesh(state, cfg)
         steps = make_stepper(state, cfg)                # rebuild forms on the new mesh
 
-Mesh (:func:`adapted_mesh`): a structured coarse box (``create_rectangle`` /
+Mesh (:func:`membrane_mesh`, chosen by ``mesh.remesher``):
+
+``"gmsh"`` (default, :func:`gmsh_mesh`): the graded gmsh band mesh of
+:func:`femvesicle.meshes.box.build_box_mesh`, with the size driven by the distance to
+the current membrane points (a gmsh size callback querying a k-d tree): h_membrane
+within ``band_width``, linear to h_bulk over ``TRANSITION_CELLS · h_bulk``.  Built on
+rank 0 and distributed; periodic faces matched for ``physics.boundary =
+"walls_periodic"``; facets tagged by gmsh's physical groups (WALL_TAGS).
+
+``"refine"`` (:func:`adapted_mesh`): a structured coarse box (``create_rectangle`` /
 ``create_box``) whose cells have mean edge ≈ ``BASE_FILL · h_membrane · 2^k ≤ h_bulk``
 is refined ``k`` times (Plaza refinement of the edges of marked cells, redistributed)
 where the distance to the membrane is below ``band_width`` plus one cell of the
@@ -25,6 +34,7 @@ band (allreduced; logged on rank 0 on logger "femvesicle").
 """
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
@@ -34,7 +44,7 @@ from dolfinx import mesh as dmesh
 from mpi4py import MPI
 
 from femvesicle import geometry
-from femvesicle.meshes.box import WALL_TAGS
+from femvesicle.meshes.box import WALL_TAGS, build_box_mesh
 from femvesicle.transfer import conserved, relative_change, transfer_state
 
 log = logging.getLogger("femvesicle")
@@ -97,39 +107,25 @@ def wall_facet_tags(msh, half_lengths):
 
 
 # ---------------------------------------------------------------- distance
-class MembraneDistance:
-    """|distance| to the zero level set of a P1 φ, from its edge crossings.
+def _vertex_dofs(V, n_cells):
+    """Dofs at the tdim + 1 vertices of the first n_cells cells (P1 or P2: vertex dofs
+    come first in each cell's Lagrange dof list)."""
+    tdim = V.mesh.topology.dim
+    per_cell = V.dofmap.dof_layout.num_dofs
+    return V.dofmap.list.array.reshape(-1, per_cell)[:n_cells, : tdim + 1]
 
-    The crossing points of the owned cells' edges are all-gathered (every rank holds
-    the same set, so the result does not depend on the partition) and put in a
-    scipy k-d tree.  Its accuracy is the spacing of the crossings (~h_membrane),
-    ample for marking a band several cells wide.  ``__call__(x)`` takes (N, 3) or
-    (3, N) points and returns the unsigned distance (inf if φ has no zero)."""
 
-    def __init__(self, phi):
+class PointsDistance:
+    """|distance| to a set of points on the membrane (scipy k-d tree).
+
+    ``points`` (N, 3), the same on every rank.  ``__call__(x)`` takes (N, 3) or (3, N)
+    points and returns the unsigned distance (inf if there are no points).  Its
+    accuracy is the spacing of the points, ample for a band several cells wide."""
+
+    def __init__(self, points):
         from scipy.spatial import cKDTree
 
-        V = phi.function_space
-        msh = V.mesh
-        comm = msh.comm
-        tdim = msh.topology.dim
-        n_own = msh.topology.index_map(tdim).size_local
-        cells = V.dofmap.list.array.reshape(-1, tdim + 1)[:n_own]
-        X = V.tabulate_dof_coordinates()
-        f = phi.x.array
-        i, j = np.triu_indices(tdim + 1, 1)
-        a, b = cells[:, i].ravel(), cells[:, j].ravel()
-        fa, fb = f[a], f[b]
-        cross = (fa * fb < 0) | ((fa == 0) & (fb != 0))
-        a, b, fa, fb = a[cross], b[cross], fa[cross], fb[cross]
-        s = fa / (fa - fb)
-        pts = X[a] + s[:, None] * (X[b] - X[a])
-        # zero vertices themselves
-        zero = np.flatnonzero(f[: V.dofmap.index_map.size_local] == 0)
-        pts = np.vstack([pts, X[zero]])
-        allp = comm.allgather(np.round(pts, 14))
-        allp = np.vstack(allp) if allp else np.zeros((0, 3))
-        self.points = np.unique(allp, axis=0) if len(allp) else allp
+        self.points = np.asarray(points, dtype=float).reshape(-1, 3)
         self.tree = cKDTree(self.points) if len(self.points) else None
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
@@ -141,11 +137,93 @@ class MembraneDistance:
         return self.tree.query(x)[0]
 
 
-class AnalyticDistance:
-    """|signed distance| to the configured (initial) vesicle, as MembraneDistance."""
+class MembraneDistance(PointsDistance):
+    """|distance| to the zero level set of φ (P1 or P2: its vertex values), from its
+    edge crossings.
 
-    def __init__(self, cfg):
+    The crossing points of the owned cells' edges are all-gathered (every rank holds
+    the same set, so the result does not depend on the partition); their spacing is
+    ~h_membrane."""
+
+    def __init__(self, phi):
+        V = phi.function_space
+        msh = V.mesh
+        comm = msh.comm
+        tdim = msh.topology.dim
+        n_own = msh.topology.index_map(tdim).size_local
+        cells = _vertex_dofs(V, n_own)
+        # vertex coordinates from the geometry (exact mesh nodes; tabulated dof
+        # coordinates carry cell-dependent round-off)
+        gx = msh.geometry.x
+        gd = msh.geometry.dofmap.array.reshape(-1, tdim + 1)[:n_own]
+        f = phi.x.array
+        i, j = np.triu_indices(tdim + 1, 1)
+        a, b = cells[:, i].ravel(), cells[:, j].ravel()
+        Xa, Xb = gx[gd[:, i].ravel()], gx[gd[:, j].ravel()]
+        # Orient every edge by its end coordinates: an edge seen from several cells or
+        # ranks gives the same crossing, not one rounded differently.
+        swap = (Xb[:, 0] < Xa[:, 0]) | ((Xb[:, 0] == Xa[:, 0]) & (
+            (Xb[:, 1] < Xa[:, 1]) | ((Xb[:, 1] == Xa[:, 1]) & (Xb[:, 2] < Xa[:, 2]))))
+        a, b = np.where(swap, b, a), np.where(swap, a, b)
+        Xa, Xb = np.where(swap[:, None], Xb, Xa), np.where(swap[:, None], Xa, Xb)
+        fa, fb = f[a], f[b]
+        cross = (fa * fb < 0) | ((fa == 0) & (fb != 0)) | ((fb == 0) & (fa != 0))
+        fa, fb, Xa, Xb = fa[cross], fb[cross], Xa[cross], Xb[cross]
+        s = fa / (fa - fb)
+        pts = Xa + s[:, None] * (Xb - Xa)
+        zero = f[cells] == 0  # zero vertices themselves
+        pts = np.vstack([pts, gx[gd[zero]]])
+        # Rounded to 1e-10 (far below the point spacing): φ differs between partitions
+        # by round-off (~1e-15), and the gmsh mesh reacts to any change of its sizes;
+        # rounded, the gathered set is the same on any number of ranks but for values
+        # within 1e-15 of a rounding boundary.
+        pts = np.round(pts, 10)
+        pts = np.unique(pts, axis=0) if len(pts) else pts.reshape(0, 3)
+        allp = comm.allgather(pts)
+        allp = np.vstack(allp) if allp else np.zeros((0, 3))
+        super().__init__(np.unique(allp, axis=0) if len(allp) else allp)
+
+
+def surface_points(vesicle, dim: int, spacing: float) -> np.ndarray:
+    """Points (N, 3) on the configured vesicle's surface, neighbours at most ~``spacing``
+    apart: 2D equal arc length; 3D a Fibonacci lattice of the unit sphere scaled by
+    the semi-axes (its hexagonal spacing 1.075 √(4π/N), times at most the longest axis)."""
+    a = geometry.semi_axes(vesicle, dim)
+    if dim == 2:
+        t = np.linspace(0.0, 2 * math.pi, 20001)
+        y = np.vstack([a[0] * np.cos(t), a[1] * np.sin(t)])
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(y, axis=1), axis=0))])
+        n = max(8, int(math.ceil(s[-1] / spacing)))
+        tn = np.interp(np.arange(n) * s[-1] / n, s, t)
+        y = np.vstack([a[0] * np.cos(tn), a[1] * np.sin(tn)])
+    else:
+        n = max(32, int(math.ceil(4 * math.pi * (1.075 * a.max() / spacing) ** 2)))
+        k = np.arange(n) + 0.5
+        z = 1 - 2 * k / n
+        r = np.sqrt(1 - z**2)
+        th = math.pi * (3 - math.sqrt(5)) * k
+        y = a[:, None] * np.vstack([r * np.cos(th), r * np.sin(th), z])
+    x = geometry.rotation(dim, vesicle.angle_deg) @ y + np.asarray(vesicle.center[:dim], dtype=float)[:, None]
+    out = np.zeros((x.shape[1], 3))
+    out[:, :dim] = x.T
+    return out
+
+
+class AnalyticDistance:
+    """|signed distance| to the configured (initial) vesicle, as MembraneDistance
+    (exact); ``points``: :func:`surface_points` at spacing h_membrane / 2, for the
+    gmsh remesher."""
+
+    def __init__(self, cfg, spacing: float | None = None):
         self.vesicle, self.dim = cfg.vesicle, cfg.mesh.dim
+        self.spacing = cfg.mesh.h_membrane / 2 if spacing is None else spacing
+        self._points = None
+
+    @property
+    def points(self) -> np.ndarray:
+        if self._points is None:
+            self._points = surface_points(self.vesicle, self.dim, self.spacing)
+        return self._points
 
     def __call__(self, x):
         x = np.asarray(x, dtype=float)
@@ -204,7 +282,7 @@ def adapted_mesh(comm, cfg, distance, band_width=None, margin_cells: float = MAR
         raise RuntimeError(f"adapted_mesh: still refining after {MAX_LEVELS} levels")
     ft = wall_facet_tags(msh, m.half_lengths)
     tdim = msh.topology.dim
-    info = {"levels": levels, "base_levels": k, "base_cells_per_axis": n,
+    info = {"remesher": "refine", "levels": levels, "base_levels": k, "base_cells_per_axis": n,
             "cells": msh.topology.index_map(tdim).size_global,
             "vertices": msh.topology.index_map(0).size_global,
             "seconds": time.perf_counter() - t0}
@@ -217,16 +295,103 @@ def adapted_mesh_from_config(comm, cfg):
     return adapted_mesh(comm, cfg, AnalyticDistance(cfg))
 
 
-def uniform_dofs(cfg) -> dict:
-    """DOFs of the uniformly refined structured mesh with the band's cells everywhere
-    (the adaptive mesh without its band restriction): P1 and P2-vector counts."""
+REMESHERS = ("gmsh", "refine")
+
+
+def gmsh_mesh(comm, cfg, distance, band_width=None):
+    """gmsh band mesh (meshes.box.build_box_mesh) around the membrane points
+    ``distance.points`` ((N, 3), the same on every rank: MembraneDistance,
+    AnalyticDistance, PointsDistance); periodic faces for ``physics.boundary =
+    "walls_periodic"``.  Returns (mesh, facet_tags, info) (collective; gmsh on rank 0)."""
     m = cfg.mesh
+    band = m.band_width if band_width is None else band_width
+    periodic = cfg.physics.boundary == "walls_periodic"
+    if not hasattr(distance, "points"):
+        raise TypeError(f"gmsh_mesh: distance {distance!r} has no .points (the membrane points "
+                        "the size is measured from): use MembraneDistance, AnalyticDistance or PointsDistance")
+    points = np.asarray(distance.points, dtype=float)
+    t0 = time.perf_counter()
+    msh, _, ft = build_box_mesh(comm, m.dim, m.half_lengths, m.h_membrane, m.h_bulk, band,
+                                refine="band", rank=0, periodic=periodic, membrane_points=points)
+    tdim = msh.topology.dim
+    info = {"remesher": "gmsh", "membrane_points": len(points), "periodic": periodic,
+            "cells": msh.topology.index_map(tdim).size_global,
+            "vertices": msh.topology.index_map(0).size_global,
+            "seconds": time.perf_counter() - t0}
+    return msh, ft, info
+
+
+def membrane_mesh(comm, cfg, distance, remesher=None, **mesh_kwargs):
+    """The new mesh around the membrane given by ``distance``, made by ``remesher``
+    ("gmsh": :func:`gmsh_mesh`, "refine": :func:`adapted_mesh`; default
+    ``cfg.mesh.remesher``).  Returns (mesh, facet_tags, info) (collective)."""
+    remesher = cfg.mesh.remesher if remesher is None else remesher
+    if remesher == "gmsh":
+        return gmsh_mesh(comm, cfg, distance, **mesh_kwargs)
+    if remesher == "refine":
+        return adapted_mesh(comm, cfg, distance, **mesh_kwargs)
+    raise ValueError(f"remesher = {remesher!r} must be one of {', '.join(REMESHERS)}")
+
+
+# ---------------------------------------------------------------- uniform reference
+#: cube sides (in h_membrane) of the small uniform gmsh meshes fitted by _gmsh_uniform_fit
+UNIFORM_FIT_CUBES = {2: (10, 20, 30, 40), 3: (8, 12, 16, 20)}
+
+
+def _box_measures(half_lengths):
+    """(volume, boundary measure, edge/corner term) of Π [−L_i, L_i]: 3D (V, area, total
+    edge length); 2D (area, perimeter, 1 for the 4 corners)."""
+    s = [2.0 * v for v in half_lengths]
+    if len(s) == 2:
+        return s[0] * s[1], 2 * (s[0] + s[1]), 1.0
+    a, b, c = s
+    return a * b * c, 2 * (a * b + b * c + c * a), 4 * (a + b + c)
+
+
+@functools.lru_cache(maxsize=None)
+def _gmsh_uniform_fit(dim: int, h: float) -> dict:
+    """Vertices and edges of gmsh's uniform mesh at h as ρ·volume + σ·boundary + τ·edges
+    (least squares over cubes of UNIFORM_FIT_CUBES · h; built on this rank alone)."""
+    rows, n_v, n_e = [], [], []
+    for k in UNIFORM_FIT_CUBES[dim]:
+        half = (0.5 * k * h,) * dim
+        msh, _, _ = build_box_mesh(MPI.COMM_SELF, dim, half, h, h, h, refine="uniform")
+        msh.topology.create_entities(1)
+        rows.append(_box_measures(half))
+        n_v.append(msh.topology.index_map(0).size_local)
+        n_e.append(msh.topology.index_map(1).size_local)
+    A = np.asarray(rows)
+    coef_v, *_ = np.linalg.lstsq(A, np.asarray(n_v, dtype=float), rcond=None)
+    coef_e, *_ = np.linalg.lstsq(A, np.asarray(n_e, dtype=float), rcond=None)
+    res = np.abs(A @ coef_v - n_v) / np.asarray(n_v)
+    return {"vertices": coef_v, "edges": coef_e, "max_rel_residual": float(res.max()),
+            "cubes": UNIFORM_FIT_CUBES[dim], "vertices_per_h_dim": float(coef_v[0] * h**dim)}
+
+
+def uniform_dofs(cfg, remesher=None) -> dict:
+    """P1 and P2-vector DOFs of the uniform mesh with the membrane's cells everywhere.
+
+    "refine": the structured base refined everywhere (exact count).  "gmsh"
+    (default ``cfg.mesh.remesher``): gmsh's uniform mesh at h_membrane, too big to
+    build for the paper box, estimated from small uniform cubes (:func:`_gmsh_uniform_fit`:
+    vertices and edges fitted as volume + boundary + edge terms, scaled to the box;
+    P2 = vertices + edges).  Not collective: the gmsh fit runs on the calling rank."""
+    remesher = cfg.mesh.remesher if remesher is None else remesher
+    m = cfg.mesh
+    if remesher == "gmsh":
+        fit = _gmsh_uniform_fit(m.dim, float(m.h_membrane))
+        meas = np.asarray(_box_measures(m.half_lengths))
+        n_v, n_e = float(meas @ fit["vertices"]), float(meas @ fit["edges"])
+        return {"P1": int(round(n_v)), "P2_vector": int(round(m.dim * (n_v + n_e))),
+                "method": "gmsh uniform, fitted on small cubes", "fit": fit}
+    if remesher != "refine":
+        raise ValueError(f"remesher = {remesher!r} must be one of {', '.join(REMESHERS)}")
     k = base_levels(m.h_membrane, m.h_bulk)
     a0 = BASE_FILL * m.h_membrane * 2**k / MEAN_EDGE[m.dim]
     n = [int(math.ceil(2 * L / a0 - 1e-9)) * 2**k for L in m.half_lengths]
     p1 = math.prod(ni + 1 for ni in n)
     p2 = math.prod(2 * ni + 1 for ni in n) * m.dim
-    return {"P1": p1, "P2_vector": p2}
+    return {"P1": p1, "P2_vector": p2, "method": "structured, exact"}
 
 
 # ---------------------------------------------------------------- monitor / policy
@@ -243,7 +408,7 @@ class BandMonitor:
         tdim = msh.topology.dim
         n_own = msh.topology.index_map(tdim).size_local
         v, _ = _cell_vertex_coords(msh, owned_only=True)
-        cells = V.dofmap.list.array.reshape(-1, tdim + 1)[:n_own]
+        cells = _vertex_dofs(V, n_own)
         near = (np.abs(state.phi.x.array[cells]) < self.phi_threshold).any(axis=1)
         size = _mean_edges(v[near]) if near.any() else np.zeros(0)
         coarse = size > self.size_factor * self.h
@@ -301,14 +466,15 @@ def _dofs(state) -> dict:
             "cells": state.mesh.topology.index_map(state.mesh.topology.dim).size_global}
 
 
-def remesh(state, cfg, project_velocity=None, **mesh_kwargs):
-    """New mesh refined around the current membrane, every field moved onto it,
-    ∫φ and ∫ζ_φ c restored (transfer.transfer_state).  Returns the new State; the
-    report is ``new.extras["remesh"]`` (and ``new.extras["transfer"]``)."""
+def remesh(state, cfg, project_velocity=None, remesher=None, **mesh_kwargs):
+    """New mesh around the current membrane (``remesher``, default ``cfg.mesh.remesher``:
+    :func:`membrane_mesh`), every field moved onto it, ∫φ and ∫ζ_φ c restored
+    (transfer.transfer_state).  Returns the new State; the report is
+    ``new.extras["remesh"]`` (and ``new.extras["transfer"]``)."""
     comm = state.comm
     t0 = time.perf_counter()
     dist = MembraneDistance(state.phi)
-    msh, ft, info = adapted_mesh(comm, cfg, dist, **mesh_kwargs)
+    msh, ft, info = membrane_mesh(comm, cfg, dist, remesher, **mesh_kwargs)
     t_mesh = time.perf_counter() - t0
     new = transfer_state(state, msh, ft, cfg, project_velocity=project_velocity)
     tr = new.extras["transfer"]
@@ -319,10 +485,12 @@ def remesh(state, cfg, project_velocity=None, **mesh_kwargs):
     new.extras["remesh"] = rep
     if comm.rank == 0:
         b, a = tr["before"], tr["after"]
-        log.info("remesh at step %d (t = %g): %d -> %d P1 dofs, %d -> %d cells, %d levels, "
-                 "mesh %.2f s, total %.2f s", state.step, state.t, rep["dofs_before"]["P1"],
-                 rep["dofs_after"]["P1"], rep["dofs_before"]["cells"], rep["dofs_after"]["cells"],
-                 info["levels"], t_mesh, rep["seconds_total"])
+        how = (f"{info['levels']} levels" if info["remesher"] == "refine"
+               else f"{info['membrane_points']} membrane points")
+        log.info("remesh (%s) at step %d (t = %g): %d -> %d P1 dofs, %d -> %d cells, %s, "
+                 "mesh %.2f s, total %.2f s", info["remesher"], state.step, state.t,
+                 rep["dofs_before"]["P1"], rep["dofs_after"]["P1"], rep["dofs_before"]["cells"],
+                 rep["dofs_after"]["cells"], how, t_mesh, rep["seconds_total"])
         ri = rep["rel_change_interpolated"]
         log.info("remesh: int phi %.12g -> %.12g (interp. rel. change %.2e), int zeta c %.12g -> %.12g "
                  "(%.2e), area %.10g -> %.10g (%.2e); nudged points %d",
@@ -337,6 +505,7 @@ def remesh(state, cfg, project_velocity=None, **mesh_kwargs):
     return new
 
 
-__all__ = ["adapted_mesh", "adapted_mesh_from_config", "base_mesh", "wall_facet_tags",
+__all__ = ["adapted_mesh", "adapted_mesh_from_config", "base_mesh", "wall_facet_tags", "gmsh_mesh",
+           "membrane_mesh", "REMESHERS", "surface_points", "PointsDistance",
            "MembraneDistance", "AnalyticDistance", "BandMonitor", "needs_remesh", "RemeshPolicy",
            "remesh", "uniform_dofs"]

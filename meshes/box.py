@@ -11,7 +11,11 @@ Band (``refine="band"``)
     The cell size is ``h_membrane`` where the distance to the initial membrane is at
     most ``band_width``, grows linearly to ``h_bulk`` over a transition of
     ``TRANSITION_CELLS * h_bulk`` and is ``h_bulk`` beyond.  The distance is a gmsh
-    MathEval string (``femvesicle.geometry.gmsh_distance_expr``).  ``refine="uniform"``
+    MathEval string (``femvesicle.geometry.gmsh_distance_expr``) or, with
+    ``membrane_points`` (points on the current membrane, e.g. the φ = 0 crossings of
+    ``femvesicle.adapt.MembraneDistance``), the distance to the nearest of them (a
+    scipy k-d tree in a gmsh size callback: the same ramp, :func:`band_size`).
+    With ``periodic`` the points' periodic images count too.  ``refine="uniform"``
     uses ``h_membrane`` everywhere.
 
 Periodic (``periodic=True``, ``physics.boundary = "walls_periodic"``)
@@ -68,8 +72,9 @@ def _number(name, value) -> float:
     return x
 
 
-def _validate(comm, dim, half_lengths, h_membrane, h_bulk, band_width, distance_expr, refine, rank):
-    """Checked arguments (L, h_membrane, h_bulk, band_width) or MeshError naming the parameter.
+def _validate(comm, dim, half_lengths, h_membrane, h_bulk, band_width, distance_expr, refine, rank,
+              membrane_points=None):
+    """Checked arguments (L, h_membrane, h_bulk, band_width, points) or MeshError naming the parameter.
 
     Runs on every rank with the same inputs, so every rank raises the same error."""
     def check(ok, msg):
@@ -88,11 +93,22 @@ def _validate(comm, dim, half_lengths, h_membrane, h_bulk, band_width, distance_
     check(h_b >= h_m, f"h_bulk = {h_b} must be >= h_membrane = {h_m}")
     check(band > 0, f"band_width = {band} must be > 0")
     check(refine in ("band", "uniform"), f"refine = {refine!r} must be 'band' or 'uniform'")
-    if refine == "band":
+    points = None
+    if membrane_points is not None:
+        check(refine == "band", "membrane_points is only used with refine = 'band'")
+        check(distance_expr is None, "distance_expr and membrane_points: give one, not both")
+        try:
+            points = np.asarray(membrane_points, dtype=float)
+        except (TypeError, ValueError):
+            points = None
+        check(points is not None and points.ndim == 2 and points.shape[1] == 3
+              and bool(np.isfinite(points).all()),
+              "membrane_points must be an (N, 3) array of finite coordinates")
+    elif refine == "band":
         check(isinstance(distance_expr, str) and distance_expr.strip() != "",
-              "distance_expr (a gmsh MathEval string) is required for refine = 'band'")
+              "distance_expr (a gmsh MathEval string) or membrane_points is required for refine = 'band'")
     check(isinstance(rank, int) and 0 <= rank < comm.size, f"rank = {rank!r} must be in [0, {comm.size})")
-    return L, h_m, h_b, band
+    return L, h_m, h_b, band, points
 
 
 # ---------------------------------------------------------------- gmsh (one rank)
@@ -177,7 +193,57 @@ def _set_periodic(dim, L, faces) -> None:
         gmsh.model.mesh.setPeriodic(dim - 1, faces[name + "+"], faces[name + "-"], affine)
 
 
-def _gmsh_model(dim, L, h_membrane, h_bulk, band_width, distance_expr, refine, periodic=False) -> int:
+def band_size(d, h_membrane, h_bulk, band_width, dim):
+    """The gmsh size requested at distance ``d`` from the membrane (the Threshold field):
+    ``h_membrane`` up to ``band_width``, linear to ``h_bulk`` over ``TRANSITION_CELLS *
+    h_bulk``, ``h_bulk`` beyond; 3D sizes divided by GMSH_3D_EDGE_RATIO."""
+    scale = 1.0 / GMSH_3D_EDGE_RATIO if dim == 3 else 1.0
+    t = np.clip((np.asarray(d, dtype=float) - band_width) / (TRANSITION_CELLS * h_bulk), 0.0, 1.0)
+    return scale * (h_membrane + t * (h_bulk - h_membrane))
+
+
+def _periodic_images(points, L, dim, reach):
+    """points plus their translates by ±2 L across the periodic axes, kept where within
+    ``reach`` of the box: the distance (and so the size) is then periodic, so the sizes
+    gmsh uses on a − face (copied to the + face) see a membrane near either face."""
+    out = points
+    for ax in periodic_axes(dim):
+        imgs = []
+        for sgn in (-1.0, 1.0):
+            q = out.copy()
+            q[:, ax] += sgn * 2 * L[ax]
+            imgs.append(q[np.abs(q[:, ax]) <= L[ax] + reach])
+        out = np.vstack([out] + imgs)
+    return out
+
+
+def _points_size_callback(points, h_membrane, h_bulk, band_width, dim):
+    """gmsh size callback: :func:`band_size` of the distance to the nearest membrane point.
+
+    gmsh evaluates it about once per mesh node (measured: 1.0x the node count in 3D), so
+    a k-d tree query per call (~20 µs) costs less than meshing."""
+    from scipy.spatial import cKDTree
+
+    scale = 1.0 / GMSH_3D_EDGE_RATIO if dim == 3 else 1.0
+    ramp = TRANSITION_CELLS * h_bulk
+    far = band_width + ramp
+    h_m, h_b = scale * h_membrane, scale * h_bulk
+    if len(points) == 0:  # no membrane: bulk size everywhere
+        return lambda dim, tag, x, y, z, *lc: h_b
+    tree = cKDTree(points)
+    query = tree.query
+
+    def size(dim, tag, x, y, z, *lc):  # gmsh 4.8 passes 5 arguments, 4.11 also lc
+        d = query((x, y, z), distance_upper_bound=far)[0]  # inf beyond the ramp
+        t = (d - band_width) / ramp
+        t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
+        return h_m + t * (h_b - h_m)
+
+    return size
+
+
+def _gmsh_model(dim, L, h_membrane, h_bulk, band_width, distance_expr, refine, periodic=False,
+                membrane_points=None) -> int:
     """Box, physical groups, size field and mesh in the current gmsh model; returns #cells."""
     occ, mesh = gmsh.model.occ, gmsh.model.mesh
     if dim == 2:
@@ -204,7 +270,13 @@ def _gmsh_model(dim, L, h_membrane, h_bulk, band_width, distance_expr, refine, p
         _set_periodic(dim, L, faces)
 
     scale = 1.0 / GMSH_3D_EDGE_RATIO if dim == 3 else 1.0
-    if refine == "band":
+    callback = refine == "band" and membrane_points is not None
+    if callback:
+        if periodic:
+            membrane_points = _periodic_images(membrane_points, L, dim,
+                                               band_width + TRANSITION_CELLS * h_bulk)
+        mesh.setSizeCallback(_points_size_callback(membrane_points, h_membrane, h_bulk, band_width, dim))
+    elif refine == "band":
         dist = mesh.field.add("MathEval")
         mesh.field.setString(dist, "F", distance_expr)
         size = mesh.field.add("Threshold")
@@ -213,11 +285,16 @@ def _gmsh_model(dim, L, h_membrane, h_bulk, band_width, distance_expr, refine, p
         mesh.field.setNumber(size, "SizeMax", scale * h_bulk)
         mesh.field.setNumber(size, "DistMin", band_width)
         mesh.field.setNumber(size, "DistMax", band_width + TRANSITION_CELLS * h_bulk)
+        mesh.field.setAsBackgroundMesh(size)
     else:
         size = mesh.field.add("MathEval")
         mesh.field.setString(size, "F", repr(scale * h_membrane))
-    mesh.field.setAsBackgroundMesh(size)
-    mesh.generate(dim)
+        mesh.field.setAsBackgroundMesh(size)
+    try:
+        mesh.generate(dim)
+    finally:
+        if callback:  # global to gmsh, not per model: keep it out of later meshes
+            mesh.removeSizeCallback()
 
     cell_type = {2: 2, 3: 4}[dim]  # gmsh: 3-node triangle, 4-node tetrahedron
     tags, _ = mesh.getElementsByType(cell_type)
@@ -226,15 +303,18 @@ def _gmsh_model(dim, L, h_membrane, h_bulk, band_width, distance_expr, refine, p
 
 # ---------------------------------------------------------------- public API
 def build_box_mesh(comm, dim, half_lengths, h_membrane, h_bulk, band_width,
-                   distance_expr=None, refine="band", rank=0, periodic=False):
+                   distance_expr=None, refine="band", rank=0, periodic=False, membrane_points=None):
     """Mesh of Π [−L_i, L_i] refined in a band around the membrane (see module docstring).
 
+    The membrane is ``distance_expr`` (gmsh MathEval |distance|) or ``membrane_points``
+    ((N, 3) points on it, the same on every rank; only ``rank`` uses them).
     ``periodic``: matching nodes on the opposite non-wall faces (x± in 2D; x±, y± in 3D).
     Collective on ``comm``; gmsh runs on ``rank`` only.  Returns
     ``(mesh, cell_tags, facet_tags)``; raises :class:`MeshError` on every rank.
     """
-    L, h_membrane, h_bulk, band_width = _validate(comm, dim, half_lengths, h_membrane, h_bulk,
-                                                  band_width, distance_expr, refine, rank)
+    L, h_membrane, h_bulk, band_width, points = _validate(
+        comm, dim, half_lengths, h_membrane, h_bulk, band_width, distance_expr, refine, rank,
+        membrane_points)
     if not isinstance(periodic, (bool, np.bool_)):
         raise MeshError(f"periodic = {periodic!r} must be True or False")
 
@@ -243,7 +323,7 @@ def build_box_mesh(comm, dim, half_lengths, h_membrane, h_bulk, band_width,
         try:
             session.start()
             n_gmsh = _gmsh_model(dim, L, h_membrane, h_bulk, band_width, distance_expr, refine,
-                                 bool(periodic))
+                                 bool(periodic), points)
             errors = session.errors()
             if errors:
                 raise RuntimeError("; ".join(errors))

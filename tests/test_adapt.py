@@ -4,7 +4,8 @@ The band criterion is the one of tests/test_meshes.py: cells whose midpoint is w
 band_width of the membrane have edges ≤ 1.5 h_membrane (2D; gmsh's own band meshes
 meet the same bound).  The structured base cells are right triangles (legs a, a, √2a)
 or Kuhn tetrahedra, refined by Plaza bisection, so the band's longest edge is √2 a =
-1.24 h (2D) with a mean edge of 0.99 h (measured).
+1.24 h (2D) with a mean edge of 0.99 h (measured).  Those tests pin ``remesher="refine"``;
+the gmsh remesher (the default, ``mesh.remesher``) has its own tests at the end.
 """
 import dataclasses
 import numpy as np
@@ -73,7 +74,7 @@ def test_remesh_follows_translated_rotated_vesicle():
     st.phi.interpolate(lambda x: phi_profile(geometry.signed_distance(x, moved, 2), cfg.interface.eps_phi))
     mon = adapt.BandMonitor(cfg)
     assert mon.check(st)["fires"], mon.last
-    new = adapt.remesh(st, cfg)
+    new = adapt.remesh(st, cfg, remesher="refine")
     h = cfg.mesh.h_membrane
     r = box.band_cell_size(new.mesh, _distance(moved, 2), cfg.mesh.band_width)
     assert r["band_max"] <= 1.5 * h, r
@@ -102,7 +103,7 @@ def test_remesh_3d_small():
     moved = dataclasses.replace(cfg.vesicle, center=(0.3, 0.0, -0.2))
     st.phi.interpolate(lambda x: phi_profile(geometry.signed_distance(x, moved, 3), cfg.interface.eps_phi))
     assert adapt.needs_remesh(st, cfg)
-    new = adapt.remesh(st, cfg)
+    new = adapt.remesh(st, cfg, remesher="refine")
     h = cfg.mesh.h_membrane
     r = box.band_cell_size(new.mesh, _distance(moved, 3), cfg.mesh.band_width)
     # 3D: Kuhn tetrahedra (edges a, √2a, √3a) and their Plaza children: longest √3a =
@@ -125,7 +126,7 @@ def test_dofs_against_uniform_2d():
     8414.  The band (area ≈ 3.3 of 16) caps any band mesh at ~4.8× here."""
     cfg = _cfg(h=0.025, **{"mesh.h_bulk": 0.25})
     msh, _, info = adapt.adapted_mesh_from_config(COMM, cfg)
-    uni = adapt.uniform_dofs(cfg)
+    uni = adapt.uniform_dofs(cfg, remesher="refine")
     umsh, _, _ = box.build_box_mesh(COMM, 2, cfg.mesh.half_lengths, cfg.mesh.h_membrane, cfg.mesh.h_bulk,
                                     cfg.mesh.band_width, refine="uniform")
     n_gmsh = umsh.topology.index_map(0).size_global
@@ -142,7 +143,7 @@ def test_dofs_against_uniform_3d():
     thin here (2 cells each side), so the graded transition costs relatively more."""
     cfg = _cfg(dim=3, h=0.1)
     msh, _, info = adapt.adapted_mesh_from_config(COMM, cfg)
-    uni = adapt.uniform_dofs(cfg)
+    uni = adapt.uniform_dofs(cfg, remesher="refine")
     ratio = uni["P1"] / info["vertices"]
     print(f"3D: adaptive {info['vertices']} P1 dofs, structured uniform {uni['P1']} ({ratio:.2f}x), "
           f"P2 velocity {uni['P2_vector']} uniform")
@@ -202,11 +203,13 @@ def _gathered(f):
 
 
 @pytest.mark.mpi
-def test_remesh_same_on_any_number_of_ranks():
+@pytest.mark.parametrize("remesher", adapt.REMESHERS)
+def test_remesh_same_on_any_number_of_ranks(remesher):
     """remesh of a moved vesicle on COMM_WORLD and on COMM_SELF: the same mesh, the same
     conserved quantities (1e-12 relative) and the same φ, c at the same coordinates.
-    Under mpirun -n 2 this compares 2 ranks with 1."""
-    cfg = _cfg()
+    Under mpirun -n 2 this compares 2 ranks with 1 (gmsh: the gathered membrane points
+    are the same set, so rank 0 meshes the same model)."""
+    cfg = _cfg(**{"mesh.remesher": f"'{remesher}'"})
     moved = dataclasses.replace(cfg.vesicle, center=(0.25, -0.15), angle_deg=30.0)
     res = {}
     for name, comm in (("self", MPI.COMM_SELF), ("world", COMM)):
@@ -223,3 +226,186 @@ def test_remesh_same_on_any_number_of_ranks():
     for (Xs, vs), (Xw, vw) in zip(fs, fw):
         assert Xs.shape == Xw.shape and np.abs(Xs - Xw).max() <= 1e-12
         assert np.abs(vs - vw).max() <= 1e-12
+
+
+# ---------------------------------------------------------------- the gmsh remesher
+def _moved_state(cfg, center, angle_deg=0.0, comm=COMM):
+    """Initial State on the gmsh band mesh, then φ of the vesicle moved to ``center``."""
+    msh, _, ft = box.mesh_from_config(comm, cfg)
+    st = initial_state(msh, ft, cfg)
+    moved = dataclasses.replace(cfg.vesicle, center=center, angle_deg=angle_deg)
+    dim = cfg.mesh.dim
+    st.phi.interpolate(lambda x: phi_profile(geometry.signed_distance(x, moved, dim), cfg.interface.eps_phi))
+    return st, moved
+
+
+def _check_wall_tags(msh, ft, L):
+    """Every exterior facet is tagged, every tag lies on its face, every face has tags.
+    (gmshio also tags a few ghost-side boundary facets that exterior_facet_indices of
+    0.5.2 leaves out under MPI, as on the initial mesh: so ⊆, not =.)"""
+    tdim = msh.topology.dim
+    ext = dmesh.exterior_facet_indices(msh.topology)
+    assert np.isin(ext, ft.indices).all()
+    mid = dmesh.compute_midpoints(msh, tdim - 1, ft.indices)
+    for name, tag in list(box.WALL_TAGS.items())[: 2 * tdim]:
+        axis, sign = "xyz".index(name[0]), (1 if name[1] == "+" else -1)
+        sel = ft.values == tag
+        assert np.allclose(mid[sel, axis], sign * L[axis], atol=1e-12), name
+        assert COMM.allreduce(int(sel.sum()), op=MPI.SUM) > 0, name
+
+
+@pytest.mark.mpi
+def test_gmsh_remesh_follows_moved_vesicle():
+    """The default remesher (gmsh): after moving the vesicle the monitor fires; on the
+    new mesh every cell with a vertex where |φ| < 0.9 has mean edge ≤ 1.5 h (the monitor
+    is quiet; measured max 1.20 h), the band around the moved membrane is at h, the
+    walls carry WALL_TAGS, and ∫φ, ∫ζ_φ c are restored to 1e-10."""
+    cfg = _cfg()
+    assert cfg.mesh.remesher == "gmsh"
+    st, moved = _moved_state(cfg, (0.25, -0.15), 30.0)
+    mon = adapt.BandMonitor(cfg)
+    assert mon.check(st)["fires"], mon.last
+    new = adapt.remesh(st, cfg)
+    rep = new.extras["remesh"]
+    assert rep["mesh"]["remesher"] == "gmsh"
+    r = mon.check(new)
+    assert not r["fires"] and r["max_cell_size_over_h"] <= 1.5 and r["n_membrane_cells"] > 0, r
+    h = cfg.mesh.h_membrane
+    band = box.band_cell_size(new.mesh, _distance(moved, 2), cfg.mesh.band_width)
+    assert band["band_max"] <= 1.5 * h and 0.9 * h <= band["band_mean"] <= 1.1 * h, band
+    # graded: the cells far from the moved membrane are coarse
+    assert band["out_max"] > 0.5 * cfg.mesh.h_bulk, band
+    _check_wall_tags(new.mesh, new.facet_tags, cfg.mesh.half_lengths)
+    assert rep["rel_change_interpolated"]["int_phi"] > 1e-12  # there was something to restore
+    assert rep["rel_change_after"]["int_phi"] <= 1e-10
+    assert rep["rel_change_after"]["int_zeta_c"] <= 1e-10
+
+
+@pytest.mark.mpi
+def test_gmsh_remesher_lighter_than_refine_2d():
+    """Same config and membrane (default 2D: h 0.025, h_bulk 0.25, band 0.3): the gmsh
+    remesh has fewer P1 and P2-vector DOFs than the refine remesh (measured 8.4k vs 9.5k
+    vertices) and ≥ 3x fewer than the uniform estimate (measured 3.4x)."""
+    cfg = _cfg(h=0.025, **{"mesh.h_bulk": 0.25})
+    msh, _, ft = box.mesh_from_config(COMM, cfg)
+    st = initial_state(msh, ft, cfg)
+    dist = adapt.MembraneDistance(st.phi)
+    counts = {}
+    for r in adapt.REMESHERS:
+        m, _, info = adapt.membrane_mesh(COMM, cfg, dist, r)
+        assert info["remesher"] == r
+        m.topology.create_entities(1)
+        nv, ne = m.topology.index_map(0).size_global, m.topology.index_map(1).size_global
+        counts[r] = (nv, 2 * (nv + ne))
+    uni = adapt.uniform_dofs(cfg)
+    assert counts["gmsh"][0] < counts["refine"][0] and counts["gmsh"][1] < counts["refine"][1], counts
+    assert uni["P1"] >= 3.0 * counts["gmsh"][0], (uni, counts)
+
+
+@pytest.mark.mpi
+def test_gmsh_points_size_is_the_threshold_ramp():
+    """meshes.box with membrane_points (k-d tree size callback) makes the same mesh density
+    as the MathEval + Threshold band mesh of the same circle: vertex counts within 2%
+    (measured 9779 vs 9776), band at h."""
+    h, hb, band = 0.025, 0.25, 0.3
+    cfg = config.from_dict({"mesh": {"dim": 2, "h_membrane": h}, "vesicle": {"shape": "circle"}})
+    expr = geometry.gmsh_distance_expr(cfg.vesicle, 2)
+    pts = adapt.surface_points(cfg.vesicle, 2, h / 2)
+    assert np.allclose(np.linalg.norm(pts, axis=1), 1.0) and np.all(pts[:, 2] == 0)
+    m1, _, _ = box.build_box_mesh(COMM, 2, (2.0, 2.0), h, hb, band, expr)
+    m2, _, _ = box.build_box_mesh(COMM, 2, (2.0, 2.0), h, hb, band, membrane_points=pts)
+    n1, n2 = m1.topology.index_map(0).size_global, m2.topology.index_map(0).size_global
+    assert abs(n2 / n1 - 1) < 0.02, (n1, n2)
+    r = box.band_cell_size(m2, lambda x: np.linalg.norm(x[:2], axis=0) - 1, band)
+    assert r["band_max"] <= 1.5 * h and 0.9 * h <= r["band_mean"] <= 1.1 * h, r
+    ramp = box.band_size(np.array([0.0, band, band + 2 * hb, 10.0]), h, hb, band, 2)
+    assert np.allclose(ramp, [h, h, (h + hb) / 2, hb])
+    with pytest.raises(box.MeshError, match="^distance_expr and membrane_points"):
+        box.build_box_mesh(COMM, 2, (2.0, 2.0), h, hb, band, expr, membrane_points=pts)
+    with pytest.raises(box.MeshError, match="^membrane_points must be"):
+        box.build_box_mesh(COMM, 2, (2.0, 2.0), h, hb, band, membrane_points=pts[:, :2])
+
+
+def _face_mismatch(msh, L, axis):
+    """(#nodes on x_axis = −L, on +L, max distance from a translated node to the nearest
+    node of the other face), gathered from all ranks."""
+    x = msh.geometry.x
+    faces = []
+    for s in (-1.0, 1.0):
+        f = np.concatenate(msh.comm.allgather(x[np.abs(x[:, axis] - s * L[axis]) < 1e-12]))
+        faces.append(np.unique(f, axis=0))
+    lo, hi = faces
+    hi = hi.copy()
+    hi[:, axis] -= 2 * L[axis]
+    d = np.linalg.norm(hi[:, None, :] - lo[None, :, :], axis=2)
+    return len(lo), len(faces[1]), max(d.min(axis=1).max(), d.min(axis=0).max())
+
+
+@pytest.mark.mpi
+def test_gmsh_remesh_periodic_faces_match():
+    """physics.boundary = walls_periodic: the gmsh remesh keeps node-for-node matching x
+    faces (setPeriodic), even with the membrane band reaching a periodic face (the size
+    sees the membrane's periodic images)."""
+    cfg = _cfg(**{"physics.boundary": "'walls_periodic'", "mesh.half_lengths": "[1.5, 1.5]"})
+    st, _ = _moved_state(cfg, (0.35, 0.0))  # tip at x = 1.35: its band crosses x = 1.5
+    new = adapt.remesh(st, cfg, project_velocity=False)
+    assert new.extras["remesh"]["mesh"]["periodic"]
+    L = cfg.mesh.half_lengths
+    n_lo, n_hi, dist = _face_mismatch(new.mesh, L, 0)
+    assert n_lo == n_hi > 4 and dist < 1e-12, (n_lo, n_hi, dist)
+    # the face near the tip is refined: its nodes are ~h apart, not h_bulk
+    assert n_lo > 2 * (2 * L[1] / cfg.mesh.h_bulk), n_lo
+    assert not adapt.BandMonitor(cfg).check(new)["fires"]
+
+
+@pytest.mark.mpi
+def test_uniform_estimate_matches_gmsh_uniform_2d():
+    """uniform_dofs (gmsh): the fit on small uniform cubes predicts the vertices and P2
+    DOFs of the real uniform gmsh mesh of [−2, 2]² at h = 0.05 to 5% (measured −2.1%,
+    on [−2, 2]³ at h = 0.1: −1.8% / −2.6%)."""
+    cfg = _cfg()
+    est = adapt.uniform_dofs(cfg)
+    m = cfg.mesh
+    umsh, _, _ = box.build_box_mesh(COMM, 2, m.half_lengths, m.h_membrane, m.h_bulk, m.band_width,
+                                    refine="uniform")
+    umsh.topology.create_entities(1)
+    nv, ne = umsh.topology.index_map(0).size_global, umsh.topology.index_map(1).size_global
+    assert abs(est["P1"] / nv - 1) < 0.05, (est["P1"], nv)
+    assert abs(est["P2_vector"] / (2 * (nv + ne)) - 1) < 0.05, (est["P2_vector"], 2 * (nv + ne))
+    assert est["fit"]["max_rel_residual"] < 0.03, est["fit"]
+
+
+def test_gmsh_remesh_3d_tiny():
+    """Tiny 3D gmsh remesh (sphere r = 0.8 moved by (0.3, 0, −0.2) in [−1.5, 1.5]³, h 0.15,
+    ε 0.075, band 0.3, h_bulk 0.6): the monitor is quiet after it, conservation restored,
+    fewer vertices than the refine remesher of the same membrane."""
+    cfg = _cfg(dim=3, h=0.15, **{"interface.eps_phi": 0.075, "mesh.band_width": 0.3, "mesh.h_bulk": 0.6,
+                                 "vesicle.shape": "'sphere'", "vesicle.radius": 0.8,
+                                 "composition.init": "'uniform'"})
+    st, moved = _moved_state(cfg, (0.3, 0.0, -0.2))
+    assert adapt.needs_remesh(st, cfg)
+    new = adapt.remesh(st, cfg)
+    r = adapt.BandMonitor(cfg).check(new)
+    assert not r["fires"] and r["n_membrane_cells"] > 0, r
+    rep = new.extras["remesh"]
+    assert rep["rel_change_after"]["int_phi"] <= 1e-10
+    assert rep["rel_change_after"]["int_zeta_c"] <= 1e-10
+    _check_wall_tags(new.mesh, new.facet_tags, cfg.mesh.half_lengths)
+    _, _, info = adapt.adapted_mesh(COMM, cfg, adapt.MembraneDistance(st.phi))
+    assert rep["mesh"]["vertices"] < info["vertices"], (rep["mesh"], info)
+
+
+@pytest.mark.mpi
+def test_membrane_points_and_monitor_with_degree_2():
+    """mesh.degree = 2: MembraneDistance and BandMonitor read φ's vertex dofs (the first
+    tdim + 1 of each P2 cell), so they see what they see for P1 on the same mesh (the
+    vertex values are the same profile)."""
+    out = {}
+    for degree in (1, 2):
+        cfg = _cfg(**{"mesh.degree": degree})
+        st, _ = _moved_state(cfg, (0.5, 0.0))
+        assert st.degree == degree
+        out[degree] = (adapt.MembraneDistance(st.phi).points, adapt.BandMonitor(cfg).check(st))
+    (p1, m1), (p2, m2) = out[1], out[2]
+    assert p1.shape == p2.shape and np.allclose(p1, p2, atol=1e-9)
+    assert m1 == m2 and m1["fires"], (m1, m2)

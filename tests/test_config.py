@@ -55,6 +55,7 @@ BAD = [
     ("[mesh]\ndim = 4\n", ["mesh.dim", "2 or 3"]),
     ("[mesh]\nh_membrane = 0.2\n", ["mesh.h_membrane", "eps_phi"]),
     ("[physics]\nflow = \"poiseuille\"\n", ["physics.flow", "shear"]),
+    ("[mesh]\nremesher = \"delaunay\"\n", ["mesh.remesher", "'delaunay'", "gmsh, refine"]),
     ("[physics]\nfix_membrane = 1\n", ["physics.fix_membrane", "true or false"]),
     ("[physics]\nCa = -1\n", ["physics.Ca", "> 0"]),
     ("[output]\nevery = 0\n", ["output.every", ">= 1"]),
