@@ -2,7 +2,8 @@
 
 Sections and keys (defaults follow ../shared/MODEL.md, case V2, unless noted)::
 
-    [mesh]        dim, half_lengths, h_membrane, h_bulk, band_width, refine, degree
+    [mesh]        dim, half_lengths, h_membrane, h_bulk, band_width, refine, adapt,
+                  remesher, remesh_every, degree
     [vesicle]     shape, radius, axes, center, angle_deg, profile
     [composition] init, a_ld, seed, caps, n_domains
     [physics]     Re, Ca, Pe, Pe_Gamma, Cn, Cs, kappa_B, sigma_S, M_s, xi, gamma,
@@ -40,6 +41,7 @@ class MeshConfig:
     band_width: float | None = None  # half-width of the refined band; default 6 eps_phi
     refine: str = "band"  # "band" (refined shell) or "uniform" (h_membrane everywhere)
     adapt: bool = False  # re-mesh around the current membrane when it nears the band's edge
+    remesher: str = "gmsh"  # with adapt: "gmsh" (graded band mesh) or "refine" (Plaza-refined structured box)
     remesh_every: int = 0  # with adapt: also re-mesh every this many steps (0: only on the band check)
     degree: int = 1  # Lagrange degree of the scalar phase-field fields (phi, omega, g, c, omega_c, lam)
 
@@ -108,6 +110,7 @@ class SolverConfig:
     composition: str = "direct"
     pressure_update: str = "incremental"  # the paper's p += p~, or "rotational" (docs/fluid.md)
     fluid: str = "iterative"  # tentative velocity: CG + BoomerAMG, or "direct" (MUMPS, reused)
+    lam_update: str = "accumulate"  # lam += increment (Uzawa), or "paper": lam = increment (docs/fluid.md)
 
 
 @dataclass(frozen=True)
@@ -141,12 +144,14 @@ SECTIONS = {f.name: f.default_factory for f in fields(Config)}  # type: ignore[m
 
 CHOICES = {
     ("mesh", "refine"): ("band", "uniform"),
+    ("mesh", "remesher"): ("gmsh", "refine"),
     ("vesicle", "shape"): ("circle", "ellipse", "sphere", "ellipsoid"),
     ("vesicle", "profile"): ("equilibrium", "paper"),
     ("composition", "init"): ("uniform", "random", "caps", "domains"),
     ("physics", "flow"): ("none", "quiescent", "shear"),
     ("physics", "boundary"): ("box_shear", "walls_periodic"),
     ("solver", "pressure_update"): ("incremental", "rotational"),
+    ("solver", "lam_update"): ("accumulate", "paper"),
     ("solver", "fluid"): ("iterative", "direct"),
     ("solver", "membrane"): ("direct", "iterative"),
     ("solver", "composition"): ("direct", "iterative"),
