@@ -6,14 +6,16 @@ The weak forms are in :mod:`femvesicle.forms.fluid` and
 KSP and options prefix, forms are compiled and constant matrices assembled once
 in the constructor:
 
-=====================  ==================  ===================================  =========
-sub-step               prefix              default                              matrix
-=====================  ==================  ===================================  =========
-tentative velocity ũ   ``velocity_``       CG + BoomerAMG (3D: tuned for P2)    once per Δt (every step if μ_in ≠ μ_out)
-pressure increment p̃   ``pressure_``       CG + BoomerAMG, constant null space  once
-velocity update uⁿ⁺¹   ``update_``         CG + Jacobi                          once
-multiplier λⁿ⁺¹        ``inextensibility_``  CG + BoomerAMG, constant null space  every step (φ changes)
-=====================  ==================  ===================================  =========
+=====================  ====================  =========================================  =========
+sub-step               prefix                default                                    matrix
+=====================  ====================  =========================================  =========
+tentative velocity ũ   ``velocity_``         CG + one BoomerAMG V-cycle per component   once per Δt (every step if μ_in ≠ μ_out,
+                                             (additive fieldsplit), previous ũ as guess  preconditioner then lagged: PCLag)
+pressure increment p̃   ``pressure_``         CG + BoomerAMG, constant null space        once
+velocity update uⁿ⁺¹   ``update_``           CG + Jacobi, product with one scalar       once
+                                             mass block (solvers.componentwise)
+multiplier λⁿ⁺¹        ``inextensibility_``  CG + BoomerAMG, constant null space        every step (φ changes)
+=====================  ====================  =========================================  =========
 
 Any ``-<prefix>ksp_type``/``-<prefix>pc_type``... on the command line or in
 PETSC_OPTIONS overrides these (solvers.make_ksp). Every solve checks the converged
@@ -43,7 +45,7 @@ from femvesicle.boundary import FluidBoundary, fluid_boundary
 from femvesicle.forms import fluid as forms
 from femvesicle.forms.energy import mu
 from femvesicle.forms.inextensibility import inextensibility
-from femvesicle.solvers import DIRECT, make_ksp, solve
+from femvesicle.solvers import DIRECT, PCLag, SolverError, componentwise, make_ksp, solve
 
 log = logging.getLogger("femvesicle")
 
@@ -54,9 +56,38 @@ AMG = {"ksp_type": "cg", "pc_type": "hypre", "pc_hypre_type": "boomeramg",
 AMG_3D = {"pc_hypre_boomeramg_strong_threshold": 0.5, "pc_hypre_boomeramg_coarsen_type": "HMIS",
           "pc_hypre_boomeramg_interp_type": "ext+i", "pc_hypre_boomeramg_P_max": 4,
           "pc_hypre_boomeramg_agg_nl": 1}
-#: The P2 mass matrix is well conditioned: CG + Jacobi.
+#: The P2 mass matrix is well conditioned: CG + Jacobi (ũ as a guess saved no iterations).
 MASS = {"ksp_type": "cg", "pc_type": "jacobi", "ksp_rtol": 1e-12, "ksp_atol": 1e-15,
         "ksp_max_it": 1000}
+#: A lagged ũ preconditioner (μ_in ≠ μ_out) is rebuilt at least every this many steps;
+#: override with -velocity_pc_lag N (1: every step).
+PC_LAG = 10
+
+
+def velocity_iterative(dim: int) -> dict:
+    """Defaults of the iterative ũ solve: CG, preconditioned by one BoomerAMG V-cycle on
+    each velocity component's diagonal block (additive fieldsplit of the interleaved dofs).
+
+    D(u):D(v) is spectrally equivalent to its component-diagonal part (Korn), so the
+    component blocks cost a few more iterations than BoomerAMG on the coupled matrix
+    but a V-cycle on them reads 1/d of the entries, and their setup is cheaper; in 3D
+    (h = 0.1) 16 iterations at 2.8 s instead of 21 at 7.9 s (docs/fluid.md). HMIS + ext+i + P_max 4 keep the P2 hierarchies sparse; l1 Gauss–Seidel
+    forward down, backward up is a symmetric cycle (CG) at half the cost of hypre's
+    symmetric hybrid SOR. The previous ũ is the initial guess (the test ‖r‖ ≤ rtol‖b‖
+    of PETSc's default convergence test is unchanged by a guess).
+    """
+    d = {"ksp_type": "cg", "ksp_rtol": 1e-10, "ksp_atol": 1e-13, "ksp_max_it": 500,
+         "ksp_initial_guess_nonzero": True,
+         "pc_type": "fieldsplit", "pc_fieldsplit_type": "additive", "pc_fieldsplit_block_size": dim}
+    sub = {"ksp_type": "preonly", "pc_type": "hypre", "pc_hypre_type": "boomeramg",
+           "pc_hypre_boomeramg_strong_threshold": 0.25 if dim == 2 else 0.5,
+           "pc_hypre_boomeramg_coarsen_type": "HMIS", "pc_hypre_boomeramg_interp_type": "ext+i",
+           "pc_hypre_boomeramg_P_max": 4,
+           "pc_hypre_boomeramg_relax_type_down": "l1-Gauss-Seidel",
+           "pc_hypre_boomeramg_relax_type_up": "backward-l1-Gauss-Seidel"}
+    for i in range(dim):
+        d.update({f"fieldsplit_{i}_{k}": v for k, v in sub.items()})
+    return d
 
 
 PRESSURE_UPDATES = ("incremental", "rotational")
@@ -143,6 +174,8 @@ class FluidStep:
     p_tilde: fem.Function  # p̃, the pressure increment (P1)
     phi_P: fem.Function  # the φ that Pⁿ is built from (φⁿ)
     iterations: dict  # KSP iterations of the last advance, by sub-step
+    assemblies: dict  # matrix assemblies so far, by sub-step ("velocity", "pressure", "update")
+    velocity_pc: PCLag  # builds of the ũ preconditioner: velocity_pc.setups
 
     def __init__(self, state, cfg, boundary="box_shear", gamma: float | None = None,
                  source=None, delta: float = forms.DELTA_N, pressure_update: str = "incremental"):
@@ -180,6 +213,8 @@ class FluidStep:
         self._A_u = bu.matrix(self._a_u, bcs)
         self._A_p = bp.matrix(self._a_p)
         self._M = bu.matrix(self._a_m, bcs)
+        self.assemblies = {"velocity": 1, "pressure": 1, "update": 1}
+        self._M_op = componentwise(self._M, state.dim)  # M's product at 1/dim² of the reads
         self._nullspace = bp.constants()
         self._A_p.setNullSpace(self._nullspace)
         self._A_p.setTransposeNullSpace(self._nullspace)
@@ -195,11 +230,18 @@ class FluidStep:
         comm = mesh.comm
         amg = dict(AMG, **(AMG_3D if state.dim == 3 else {}))
         # "direct": one MUMPS factorization, reused while the matrix is constant
-        # (μ_in = μ_out, fixed Δt) — in 2D ~10× cheaper per step than BoomerAMG on P2.
-        vel = DIRECT if cfg.solver.fluid == "direct" else amg
+        # (μ_in = μ_out, fixed Δt) — in 2D ~5× cheaper per step than the iterative default.
+        vel = DIRECT if cfg.solver.fluid == "direct" else velocity_iterative(state.dim)
         self._ksp_u = make_ksp(comm, "velocity_", vel, self._A_u)
         self._ksp_p = make_ksp(comm, "pressure_", amg, self._A_p)
-        self._ksp_m = make_ksp(comm, "update_", MASS, self._M)
+        self._ksp_m = make_ksp(comm, "update_", MASS, self._M_op, self._M)
+        if self._ksp_u.getType() == PETSc.KSP.Type.PREONLY:
+            self._ksp_u.setInitialGuessNonzero(False)  # PETSc refuses a guess with preonly
+        # owned slave dofs: zero in a guess (the MPC-reduced solution is 0 there, the
+        # back-substituted previous one is not)
+        self._slaves_u = bu.is_slave_owned().nonzero()[0]
+        lag = PETSc.Options().getInt("velocity_pc_lag", PC_LAG)
+        self.velocity_pc = PCLag(self._ksp_u, lag)
         self.iterations = {}
         self.compatibility = 0.0  # |Σb|/‖b‖ of the last pressure right-hand side (≈ 0)
         self._div = fem.form(ufl.div(state.u) ** 2 * ufl.dx(domain=mesh))
@@ -210,15 +252,49 @@ class FluidStep:
     def _set_dt(self, dt: float) -> None:
         self.dt.value = dt
         if self._mu_varies or self._dt_assembled != dt:
+            # the only changes of the ũ matrix: untouched otherwise, so PETSc keeps its PC
             self.boundary.velocity.matrix(self._a_u, self.boundary.bcs_u, A=self._A_u)
+            self.assemblies["velocity"] += 1
+            if self._dt_assembled != dt:
+                self.velocity_pc.force()  # Δt rescales the mass part: not a small change
             self._dt_assembled = dt
+
+    def _as_guess(self, x) -> None:
+        """x (a back-substituted solution) as an initial guess of the reduced system."""
+        if len(self._slaves_u):
+            with x.localForm() as loc:
+                loc.array[self._slaves_u] = 0.0
+
+    @staticmethod
+    def _zero(x) -> None:
+        with x.localForm() as loc:
+            loc.set(0.0)
+
+    def _solve_velocity(self) -> int:
+        """solvers.solve for ũ; a solve that fails with a lagged preconditioner is repeated
+        once with a fresh one. A failed solve zeroes x_u: it is the next guess."""
+        lag = self.velocity_pc
+        for retry in (False, True):
+            lag.prepare()
+            try:
+                its = solve(self._ksp_u, self._b_u, self._x_u, "tentative velocity")
+                break
+            except SolverError:
+                self._zero(self._x_u)
+                if retry or not lag.reused:
+                    raise
+                log.info("tentative velocity: failed with a lagged preconditioner, rebuilding it")
+                lag.force()
+        lag.record(its)
+        return its
 
     def tentative_velocity(self, dt: float) -> fem.Function:
         """ũ from the momentum equation with pⁿ, Fⁿ and λⁿ explicit; returns ``u_tilde``."""
         self._set_dt(dt)
         bu = self.boundary.velocity
         bu.rhs(self._L_u, self._b_u, self._a_u, self.boundary.bcs_u)
-        self.iterations["velocity"] = solve(self._ksp_u, self._b_u, self._x_u, "tentative velocity")
+        self._as_guess(self._x_u)  # the previous ũ
+        self.iterations["velocity"] = self._solve_velocity()
         bu.finish(self._x_u)
         bu.copy(self._x_u, self.u_tilde)
         return self.u_tilde
@@ -284,7 +360,8 @@ class FluidStep:
         return self.boundary.describe()
 
     def destroy(self) -> None:
-        for obj in (self._ksp_u, self._ksp_p, self._ksp_m, self._A_u, self._A_p, self._M,
+        ops = (self._M_op,) if self._M_op is not self._M else ()
+        for obj in (self._ksp_u, self._ksp_p, self._ksp_m, self._A_u, self._A_p, self._M, *ops,
                     self._b_u, self._x_u, self._b_p, self._x_p, self._b_m, self._x_m, self._x_rot):
             obj.destroy()
         self._mean_p.destroy()
@@ -293,6 +370,11 @@ class FluidStep:
 
 class InextensibilityStep:
     """Step 4: λⁿ⁺¹ from ξε_φ²∇·((φⁿ⁺¹)²∇λ) + ζⁿ⁺¹Pⁿ⁺¹:∇uⁿ⁺¹ = 0 (forms.inextensibility).
+
+    ``solver.lam_update``: "paper" takes the solution as λⁿ⁺¹; "accumulate" (default)
+    adds it to λⁿ, λⁿ⁺¹ = λⁿ + δλ, an Uzawa iteration on the constraint P:∇u = 0: the
+    lagged λ then converges to the tension that removes the stretching, where the
+    paper's update can remove at most half of it (docs/fluid.md, "Inextensibility").
 
     Pure Neumann (and periodic with walls_periodic): the source's mean is removed
     (the solvability condition ∫ζP:∇u = 0 is the sharp-limit dS/dt = 0, which a
@@ -321,6 +403,10 @@ class InextensibilityStep:
         self._A.setTransposeNullSpace(self._nullspace)
         self._b, self._x = bp.new_vector(), bp.new_vector()
         self._mean = _ZeroMean(bp, state.lam)
+        self.accumulate = cfg.solver.lam_update == "accumulate"
+        if self.accumulate:
+            self._increment = fem.Function(state.V)
+            self._inc_mean = _ZeroMean(bp, self._increment)
         amg = dict(AMG, **(AMG_3D if state.dim == 3 else {}))
         self._ksp = make_ksp(state.comm, "inextensibility_", amg, self._A)
         self.iterations = 0
@@ -335,11 +421,18 @@ class InextensibilityStep:
         self._nullspace.remove(self._b)
         self.iterations = solve(self._ksp, self._b, self._x, "inextensibility")
         bp.finish(self._x)
-        bp.copy(self._x, self.state.lam)
-        self._mean.shift()
+        if self.accumulate:  # Uzawa: λ builds up until the stretching it answers is gone
+            bp.copy(self._x, self._increment)
+            self._inc_mean.shift()
+            self.state.lam.x.array[:] += self._increment.x.array
+        else:
+            bp.copy(self._x, self.state.lam)
+            self._mean.shift()
         return self.iterations
 
     def destroy(self) -> None:
         for obj in (self._ksp, self._A, self._b, self._x):
             obj.destroy()
         self._mean.destroy()
+        if self.accumulate:
+            self._inc_mean.destroy()

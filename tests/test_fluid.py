@@ -538,3 +538,107 @@ def test_direct_velocity_solver_matches_iterative(kind):
         fl.destroy()
     scale = np.abs(res["iterative"]).max()
     assert COMM.allreduce(np.abs(res["direct"] - res["iterative"]).max(), op=MPI.MAX) < 1e-8 * scale
+
+
+# ---------------------------------------------------------------- matrix and preconditioner reuse
+@pytest.mark.mpi
+@pytest.mark.parametrize("kind", KINDS)
+def test_constant_matrices_assembled_once(kind):
+    """μ_in = μ_out: the ũ, p̃ and update matrices are assembled once and left untouched
+    (PETSc rebuilds a PC whenever its Mat's state changes), so the ũ preconditioner is
+    built once; a Δt change re-assembles the ũ matrix and rebuilds it, once."""
+    msh, ft = tagged_box(6)
+    st = fluid_only_state(msh, ft)
+    fl = FluidStep(st, cfg_for(), boundary=kind)
+    st.u.interpolate(shear(2))
+    states = [A.stateGet() for A in (fl._A_u, fl._A_p, fl._M)]
+    for _ in range(4):
+        fl.advance(1e-3)
+    assert [A.stateGet() for A in (fl._A_u, fl._A_p, fl._M)] == states
+    assert fl.assemblies == {"velocity": 1, "pressure": 1, "update": 1}
+    assert fl.velocity_pc.setups == 1
+    for _ in range(3):
+        fl.advance(5e-4)
+    assert fl.assemblies["velocity"] == 2 and fl.velocity_pc.setups == 2
+    assert [A.stateGet() for A in (fl._A_p, fl._M)] == states[1:]
+    fl.destroy()
+
+
+def moving_disc(st, step, eps=0.1, R=0.5):
+    """φ of a disc that moves by 0.02 per step: μ(φ) changes, the ũ matrix with it."""
+    c = 0.02 * step
+    st.phi.interpolate(lambda x: np.tanh((R - np.sqrt((x[0] - c) ** 2 + x[1] ** 2)) / (math.sqrt(2) * eps)))
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("kind", KINDS)
+def test_viscosity_contrast_lagged_preconditioner_matches_direct(kind):
+    """μ_in/μ_out = 5 and a moving φ: the ũ matrix is re-assembled every step; the iterative
+    solve keeps its preconditioner up to velocity_pc_lag steps (here 3), the direct one
+    refactors every step, and both give the same velocity to solver tolerance."""
+    opts = PETSc.Options()
+    res, fls = {}, {}
+    msh, ft = tagged_box(16)  # one mesh: under MPI a second one may be partitioned differently
+    for solver in ("iterative", "direct"):
+        st = fluid_only_state(msh, ft)
+        moving_disc(st, 0)
+        opts["velocity_pc_lag"] = 3
+        try:
+            fl = FluidStep(st, cfg_for(mu_ratio=5.0).replace(solver={"fluid": solver}), boundary=kind)
+        finally:
+            opts.delValue("velocity_pc_lag")
+        st.u.interpolate(shear(2))
+        for n in range(7):
+            moving_disc(st, n + 1)
+            fl.advance(1e-3)
+        res[solver], fls[solver] = st.u.x.array.copy(), fl
+    it, di = fls["iterative"], fls["direct"]
+    assert it.assemblies["velocity"] == di.assemblies["velocity"] == 8  # construction + every step
+    assert it.velocity_pc.setups == 3  # steps 1, 4, 7
+    assert di.velocity_pc.setups == 7  # a factorization is never reused for a changed matrix
+    scale = COMM.allreduce(np.abs(res["direct"]).max(), op=MPI.MAX)
+    diff = COMM.allreduce(np.abs(res["direct"] - res["iterative"]).max(), op=MPI.MAX)
+    assert diff < 1e-8 * scale, diff / scale
+    for fl in fls.values():
+        fl.destroy()
+
+
+def test_lagged_preconditioner_failure_rebuilds():
+    """A solve that fails with a stale preconditioner is repeated once with a fresh one
+    (a failure then is an error); here max_it is so low that both fail."""
+    msh, ft = tagged_box(8)
+    st = fluid_only_state(msh, ft)
+    moving_disc(st, 0)
+    fl = FluidStep(st, cfg_for(mu_ratio=5.0), boundary="box_shear")
+    st.u.interpolate(shear(2))
+    fl.advance(1e-3)
+    fl._ksp_u.setTolerances(max_it=1)
+    moving_disc(st, 1)
+    with pytest.raises(SolverError, match="velocity_"):
+        fl.advance(1e-3)
+    assert fl.velocity_pc.setups == 2  # the lagged try, then a rebuild
+    fl.destroy()
+
+
+@pytest.mark.mpi
+def test_componentwise_mass_product():
+    """solvers.componentwise: the P2 vector mass matrix (walls and periodic slaves
+    included) is I ⊗ M_s and its product is replaced, bit for bit here; a matrix with
+    cross-component entries (the ũ matrix) is returned as it is."""
+    from femvesicle.solvers import componentwise
+
+    msh, ft = tagged_box(6)
+    st = fluid_only_state(msh, ft)
+    fl = FluidStep(st, cfg_for(), boundary="walls_periodic")
+    assert fl._M_op is not fl._M and fl._M_op.getType() == "python"
+    x, y = fl._M.createVecs()
+    z = y.duplicate()
+    x.setRandom()
+    fl._M.mult(x, y)
+    fl._M_op.mult(x, z)
+    z.axpy(-1.0, y)
+    assert z.norm() <= 1e-15 * y.norm()
+    assert componentwise(fl._A_u, 2) is fl._A_u
+    for v in (x, y, z):
+        v.destroy()
+    fl.destroy()
