@@ -232,7 +232,8 @@ class MembraneStep:
                              "membrane_b_", self.scalar_space)
         self._S = fem.form(E.zeta(state.phi, eps) * ufl.dx(domain=mesh))
         a, L = membrane_form(self.W, state.phi, state.c, state.u, self._b.out, self.tau, self.dt, p, eps,
-                             qdeg=quadrature_degree(state.degree))
+                             qdeg=quadrature_degree(state.degree),
+                             inflow=not self.periodic)
         self._a, self._L = fem.form(a), fem.form(L)
         if self.space is None:
             self.A = fem.petsc.create_matrix(self._a)

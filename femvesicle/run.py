@@ -115,6 +115,13 @@ class _Run:
         self.rows.append(row)
         writer.write_row(row)
         writer.write_fields(self.state)
+        if self.policy is not None:  # the band check, on record at every output
+            m = self.policy.monitor
+            r = m.check(self.state)
+            logger.info("band check at t = %g: membrane cells (|phi| < %g) up to %.2f h_membrane "
+                        "(limit %g), %d of %d coarser", self.state.t, m.phi_threshold,
+                        r["max_cell_size_over_h"], m.size_factor, r["n_coarse_cells"],
+                        r["n_membrane_cells"])
         return row
 
     def remesh(self, writer) -> None:

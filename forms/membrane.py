@@ -64,7 +64,8 @@ def area_tension(S, S0, M_s):
     return M_s * (S - S0) / S0
 
 
-def membrane_form(W, phi_n, c_n, u_n, b_n, tau, dt, p, eps, eta=ETA, qdeg: int | None = None):
+def membrane_form(W, phi_n, c_n, u_n, b_n, tau, dt, p, eps, eta=ETA, qdeg: int | None = None,
+                  inflow: bool = False, phi_in: float = -1.0):
     """Bilinear and linear forms (a, L) of Step 1 on the mixed space W = Pk³.
 
     Args:
@@ -77,6 +78,11 @@ def membrane_form(W, phi_n, c_n, u_n, b_n, tau, dt, p, eps, eta=ETA, qdeg: int |
         p: PhysicsConfig (Pe, Ca, κ_B).
         eps: ε_φ.
         qdeg: quadrature degree (None: UFL's estimate; see ``quadrature_degree``).
+        inflow: the box has in- and outflow faces (box_shear: u = (γy, 0) on x = ±L):
+            the transport takes the upwind value φ_in there, ∫∇·(φⁿuⁿ)v +
+            ∫_∂Ω min(uⁿ·n, 0)(φ_in − φⁿ) v ds. Without it the inflow value is free and
+            explicit Galerkin transport is unstable there (docs/coupled.md).
+        phi_in: φ of the fluid flowing in (−1: outside the vesicle).
 
     Returns (a, L) as UFL forms; see the module docstring for the equations.
     """
@@ -93,6 +99,10 @@ def membrane_form(W, phi_n, c_n, u_n, b_n, tau, dt, p, eps, eta=ETA, qdeg: int |
     # (φ − φⁿ)/Δt + ∇·(φⁿuⁿ) = (1/Pe) ∇·(m ∇g), times Δt
     a_phi = phi * v * dx + dt / p.Pe * m * inner(grad(g), grad(v)) * dx
     L_phi = phi_n * v * dx - dt * ufl.div(phi_n * u_n) * v * dx
+    if inflow:
+        n = ufl.FacetNormal(W.mesh)
+        un_in = ufl.min_value(ufl.dot(u_n, n), 0.0)  # < 0 where fluid enters
+        L_phi -= dt * un_in * (phi_in - phi_n) * v * ufl.ds(domain=W.mesh)
     # ω = η[(f'(φⁿ) + f''(φⁿ)(φ − φⁿ))/ε − εΔφ]
     a_om = om * q * dx - eta * (f2 * phi * q / eps + eps * inner(grad(phi), grad(q))) * dx
     L_om = eta * (f1 - f2 * phi_n) * q / eps * dx

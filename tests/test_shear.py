@@ -1,0 +1,132 @@
+"""A vesicle in shear: transport through in/outflow faces, local inextensibility, tank
+treading (configs/tank_treading_2d.toml; numbers in docs/coupled.md)."""
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import ufl
+from dolfinx import fem
+from mpi4py import MPI
+
+from femvesicle import analysis, config
+from femvesicle.initial import initial_state
+from femvesicle.io import read_csv
+from femvesicle.membrane import MembraneStep
+from femvesicle.meshes.box import mesh_from_config
+from femvesicle.run import run
+
+TT = Path(__file__).resolve().parent.parent / "configs" / "tank_treading_2d.toml"
+
+
+def test_inflow_faces_take_the_upwind_phase():
+    """box_shear: fluid enters through x = ±L. A uniform φ = −1/2 in the shear u = (y, 0)
+    (∇·(φu) = 0 in the bulk) changes ∫φ in one step only by the inflow of φ_in = −1:
+
+        Δ∫φ = Δt ∫_in |u·n| (φ_in − φ) ds = Δt · 4 · (−1/2) = −2Δt   on [−2, 2]²
+
+    (∫_in |u·n| = ∫₀² y dy at x = −2 plus the same at x = 2), the Cahn–Hilliard part
+    conserving ∫φ exactly."""
+    cfg = config.load(TT, ["physics.boundary='box_shear'", "mesh.h_membrane=0.2",
+                           "interface.eps_phi=0.1", "time.dt=0.01"])
+    msh, _, ft = mesh_from_config(MPI.COMM_WORLD, cfg)
+    st = initial_state(msh, ft, cfg)
+    st.phi.x.array[:] = -0.5
+    st.omega.x.array[:] = 0.0
+    st.c.x.array[:] = -1.0
+    st.u.interpolate(lambda x: np.vstack([x[1], 0 * x[0]]))
+    total = fem.form(st.phi * ufl.dx)
+    I0 = msh.comm.allreduce(fem.assemble_scalar(total), op=MPI.SUM)
+    MembraneStep(st, cfg).advance(cfg.time.dt)
+    I1 = msh.comm.allreduce(fem.assemble_scalar(total), op=MPI.SUM)
+    assert I1 - I0 == pytest.approx(-2 * cfg.time.dt, rel=1e-8)
+
+
+def _short(tmp, name, over):
+    cfg = config.load(TT, ["time.t_end=0.2", "output.every=20"] + over)
+    run(cfg, out=tmp / name, quiet=True)
+    return read_csv(tmp / name / "diagnostics.csv")
+
+
+@pytest.mark.mpi
+def test_accumulated_lambda_reduces_membrane_stretching(shared_tmp):
+    """In shear, λ accumulated over the steps (solver.lam_update = "accumulate") lowers
+    the RMS surface divergence (P:∇u on the membrane) against λ switched off; measured
+    0.55× at t ∈ [0.1, 0.2] here (0.111 against 0.201); the paper's non-accumulated
+    update gives ~1.0× (docs/coupled.md)."""
+    off = _short(shared_tmp, "off", ["physics.inextensibility=false"])
+    on = _short(shared_tmp, "on", [])
+    w = off["t"] >= 0.1
+    ratio = on["surface_divergence"][w].mean() / off["surface_divergence"][w].mean()
+    assert ratio < 0.75, ratio
+    # and the global area stays as well held (it is the M_s penalty's job)
+    assert np.abs(on["area"] / on["area"][0] - 1).max() < 2e-3
+
+
+@pytest.mark.slow
+def test_tank_treading_steady_angle(shared_tmp):
+    """Single-component vesicle, reduced area 0.9, μ_in = μ_out (configs/tank_treading_2d.toml,
+    coarse level, t = 3): θ settles between 0° and 45° (drift < 1°/t over the last third)
+    while the membrane marker keeps turning clockwise relative to the long axis."""
+    cfg = config.load(TT)
+    run(cfg, out=shared_tmp / "tt", quiet=True)
+    d = read_csv(shared_tmp / "tt" / "diagnostics.csv")
+    s = analysis.tank_treading(d, t_from=2.0)
+    assert 0 < s["theta_mean"] < 45
+    assert abs(s["theta_drift"]) < 1.0
+    assert -1.0 < s["material_rate"] < -0.1
+
+
+def test_tank_treading_approach_fast(tmp_path):
+    """CI version of the steady-angle test (t = 1.2 instead of 3): the tilt from θ = 0
+    slows down as θ approaches its steady value (rate over [0.9, 1.2] below half the
+    rate over [0.2, 0.5]), θ stays in (0°, 45°), the marker turns clockwise relative to
+    the long axis, and the area is held to 0.2%."""
+    cfg = config.load(TT, ["time.t_end=1.2", "output.every=25"])
+    run(cfg, out=tmp_path / "tt", quiet=True, comm=MPI.COMM_SELF)
+    d = read_csv(tmp_path / "tt" / "diagnostics.csv")
+    t, th = d["t"], d["theta_deg"]
+    early = analysis.steady_angle(t[t <= 0.5], th[t <= 0.5], 0.2).drift
+    late = analysis.steady_angle(t, th, 0.9).drift
+    assert early > 0 and 0 <= late < 0.5 * early, (early, late)
+    assert 0 < th[-1] < 45
+    assert analysis.material_rate(t, th, d["ld_angle_deg"], 0.6) < -0.1
+    assert np.abs(d["area"] / d["area"][0] - 1).max() < 2e-3
+
+
+@pytest.mark.mpi
+def test_remeshed_run_independent_of_rank_count(shared_tmp):
+    """Shear with re-meshing (mesh.adapt, every 40 steps) on all ranks and on one rank
+    alone: diagnostics agree to 1e-8 relative, as on a fixed mesh. Justification: the
+    gmsh remesher builds the mesh on rank 0 from the gathered membrane points, the same
+    set for any rank count, so both runs see the same meshes; only solver round-off
+    and summation order differ (measured 1.2e-9 worst, E_bend, over 3 re-meshes)."""
+    comm = MPI.COMM_WORLD
+    cfg = config.load(TT, ["time.t_end=0.12", "output.every=20", "mesh.adapt=true",
+                           "mesh.remesh_every=40"])
+    run(cfg, out=shared_tmp / "all_ranks", quiet=True)
+    if comm.rank == 0:
+        run(cfg, out=shared_tmp / "one_rank", quiet=True, comm=MPI.COMM_SELF)
+    comm.barrier()
+    a = read_csv(shared_tmp / "all_ranks" / "diagnostics.csv")
+    b = read_csv(shared_tmp / "one_rank" / "diagnostics.csv")
+    log = (shared_tmp / "one_rank" / "run.log").read_text()
+    assert log.count("INFO remesh (") == 3
+    for k in a:
+        scale = max(np.abs(b[k]).max(), 1e-12)
+        assert np.abs(a[k] - b[k]).max() <= 1e-8 * scale, (k, a[k], b[k])
+
+
+def test_moving_vesicle_stays_in_the_fine_band(tmp_path):
+    """Off-centre (y = 0.5, carried along x at ~0.5) and started at −40° (it turns
+    through 0° toward its tank-treading tilt): with mesh.adapt the band check logged
+    at every output never sees membrane cells (|φ| < 0.9) coarser than 1.5 h_membrane,
+    and it has re-meshed at least once (measured: at t = 1.0, largest 1.57 h)."""
+    cfg = config.load(TT, ["vesicle.center=[0.0, 0.5]", "vesicle.angle_deg=-40",
+                           "mesh.adapt=true", "time.t_end=1.1", "output.every=50"])
+    run(cfg, out=tmp_path / "move", quiet=True, comm=MPI.COMM_SELF)
+    log = (tmp_path / "move" / "run.log").read_text().splitlines()
+    checks = [line for line in log if "band check at t" in line]
+    sizes = [float(line.split("up to ")[1].split(" h_membrane")[0]) for line in checks]
+    assert len(checks) == 23 and max(sizes) <= 1.5, sizes
+    assert sum("INFO remesh (" in line for line in log) >= 1
