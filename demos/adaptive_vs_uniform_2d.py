@@ -8,11 +8,12 @@ Case: configs/tank_treading_2d.toml (h = ε = 0.1, walls at y = ±2, x periodic)
 Uniform: h_bulk = h_membrane (every cell at the membrane size). Adaptive: the default band
 (6ε) with mesh.adapt = true, re-meshed on the band check and every ``--remesh-every``
 steps (so the transfer runs even while the tilt stays inside the band). Prints DOFs,
-the number of re-meshes and, per diagnostic, max_t |adaptive − uniform| / max_t |uniform|.
+seconds per step, the number of re-meshes and, per diagnostic, max_t |adaptive − uniform| / max_t |uniform|.
 """
 from __future__ import annotations
 
 import argparse
+import time
 from pathlib import Path
 
 import numpy as np
@@ -44,9 +45,14 @@ def main() -> None:
         "uniform": base + [f"mesh.h_bulk={h}"],  # the band ramp to h_bulk = h is flat
         "adaptive": base + ["mesh.adapt=true", f"mesh.remesh_every={args.remesh_every}"],
     }
+    seconds = {}
     for name, over in cases.items():
         if not args.reuse:
-            run(config.load(args.config, over), out=out / name, overwrite=True, quiet=True)
+            cfg = config.load(args.config, over)
+            t0 = time.perf_counter()
+            run(cfg, out=out / name, overwrite=True, quiet=True)
+            steps = round(cfg.time.t_end / cfg.time.dt)
+            seconds[name] = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX) / steps
     if comm.rank != 0:
         return
     d = {name: read_csv(out / name / "diagnostics.csv") for name in cases}
@@ -57,7 +63,8 @@ def main() -> None:
         log = (out / name / "run.log").read_text()
         remeshes = log.count("INFO remesh (")
         dofs = [line for line in log.splitlines() if "dofs" in line.lower()][:1]
-        print(f"{name}: {remeshes} re-meshes; {dofs[0].split('INFO')[-1].strip() if dofs else ''}")
+        per_step = f"{seconds[name]:.3f} s/step (incl. output, re-meshing), " if name in seconds else ""
+        print(f"{name}: {per_step}{remeshes} re-meshes; {dofs[0].split('INFO')[-1].strip() if dofs else ''}")
     print(f"t in [0, {u['t'][n - 1]:g}], {n} rows")
     for k in COMPARE:
         scale = np.abs(u[k][:n]).max()
