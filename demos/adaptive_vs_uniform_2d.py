@@ -62,7 +62,7 @@ def main() -> None:
     for name in cases:
         log = (out / name / "run.log").read_text()
         remeshes = log.count("INFO remesh (")
-        dofs = [line for line in log.splitlines() if "dofs" in line.lower()][:1]
+        dofs = [line for line in log.splitlines() if "INFO mesh:" in line][:1]
         per_step = f"{seconds[name]:.3f} s/step (incl. output, re-meshing), " if name in seconds else ""
         print(f"{name}: {per_step}{remeshes} re-meshes; {dofs[0].split('INFO')[-1].strip() if dofs else ''}")
     print(f"t in [0, {u['t'][n - 1]:g}], {n} rows")
