@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # femvesicle set-up and entry point.
-#   bash dev.sh run  [femvesicle run args...]   install what is missing, then run
+#   bash dev.sh run  [--set k=v ...] [--out DIR]  install what is missing, then run the main
+#                    job: demos/shear_2d.py (2D two-component vesicle in shear, PNG of theta(t))
 #   bash dev.sh test                            install what is missing, then run the tests
 # Idempotent: when everything is installed it only checks and goes on.
 set -euo pipefail
@@ -44,7 +45,7 @@ export PATH="$VENV/bin:$PATH"
 
 cmd=${1:-run}; shift || true
 case "$cmd" in
-  run)  exec "$VENV/bin/femvesicle" run "$@" ;;
+  run)  exec "$VENV/bin/python" demos/shear_2d.py "$@" ;;
   test) exec bash tests/run_all.sh "$@" ;;
   shell) exec "$@" ;;
   *) echo "usage: bash dev.sh {run|test|shell CMD...}" >&2; exit 2 ;;
