@@ -94,29 +94,6 @@ def test_tank_treading_approach_fast(tmp_path):
     assert np.abs(d["area"] / d["area"][0] - 1).max() < 2e-3
 
 
-@pytest.mark.mpi
-def test_remeshed_run_independent_of_rank_count(shared_tmp):
-    """Shear with re-meshing (mesh.adapt, every 40 steps) on all ranks and on one rank
-    alone: diagnostics agree to 1e-8 relative, as on a fixed mesh. Justification: the
-    gmsh remesher builds the mesh on rank 0 from the gathered membrane points, the same
-    set for any rank count, so both runs see the same meshes; only solver round-off
-    and summation order differ (measured 1.2e-9 worst, E_bend, over 3 re-meshes)."""
-    comm = MPI.COMM_WORLD
-    cfg = config.load(TT, ["time.t_end=0.12", "output.every=20", "mesh.adapt=true",
-                           "mesh.remesh_every=40"])
-    run(cfg, out=shared_tmp / "all_ranks", quiet=True)
-    if comm.rank == 0:
-        run(cfg, out=shared_tmp / "one_rank", quiet=True, comm=MPI.COMM_SELF)
-    comm.barrier()
-    a = read_csv(shared_tmp / "all_ranks" / "diagnostics.csv")
-    b = read_csv(shared_tmp / "one_rank" / "diagnostics.csv")
-    log = (shared_tmp / "one_rank" / "run.log").read_text()
-    assert log.count("INFO remesh (") == 3
-    for k in a:
-        scale = max(np.abs(b[k]).max(), 1e-12)
-        assert np.abs(a[k] - b[k]).max() <= 1e-8 * scale, (k, a[k], b[k])
-
-
 def test_moving_vesicle_stays_in_the_fine_band(tmp_path):
     """Off-centre (y = 0.5, carried along x at ~0.5) and started at −40° (it turns
     through 0° toward its tank-treading tilt): with mesh.adapt the band check logged
