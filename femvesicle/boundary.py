@@ -185,6 +185,16 @@ class ConstrainedSpace:
         A.assemble()
         return A
 
+    def system(self, a, L, w):
+        """(A, b, x) for the compiled forms a, L whose solution goes to the Function w.
+
+        Without an MPC, x is w.vector (the solve writes into w directly); with one, A is
+        assembled once to get the MPC's sparsity and x is a separate vector of the MPC
+        layout (more ghosts than w's space), copied into w after a solve."""
+        if self.mpc is None:
+            return fem.petsc.create_matrix(a), fem.petsc.create_vector(L), w.vector
+        return self.matrix(a), self.new_vector(), self.new_vector()
+
     def new_vector(self) -> PETSc.Vec:
         """A ghosted vector with the layout of this space's systems."""
         imap = self.space.dofmap.index_map

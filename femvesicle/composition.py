@@ -124,15 +124,9 @@ class CompositionStep:
             from femvesicle.membrane import periodic_space
 
             self.space = periodic_space(self.W)
-        if self.space is None:
-            self.A = fem.petsc.create_matrix(self.a)
-            self.b = fem.petsc.create_vector(self.L)
-            self._x = self.w.vector  # the solve writes into w directly
-        else:  # MPC layout (more ghosts than W): solve into _x, then copy into w
-            self.A = self.space.matrix(self.a)
-            self.b, self._x = self.space.new_vector(), self.space.new_vector()
         # plain dolfinx assembly for box_shear, MPC-reduced for walls_periodic
         self._assembler = self.space if self.space is not None else ConstrainedSpace(self.W)
+        self.A, self.b, self._x = self._assembler.system(self.a, self.L, self.w)
         self._map_c = _sub_map(state.V, self.W, 0)
         self._map_w = _sub_map(state.V, self.W, 1)
 

@@ -235,15 +235,9 @@ class MembraneStep:
                              qdeg=quadrature_degree(state.degree),
                              inflow=not self.periodic)
         self._a, self._L = fem.form(a), fem.form(L)
-        if self.space is None:
-            self.A = fem.petsc.create_matrix(self._a)
-            self.rhs = fem.petsc.create_vector(self._L)
-            self._x = self.w.vector  # the solve writes into w directly
-        else:  # MPC layout (more ghosts than W): solve into _x, then copy into w
-            self.A = self.space.matrix(self._a)
-            self.rhs, self._x = self.space.new_vector(), self.space.new_vector()
         # plain dolfinx assembly for box_shear, MPC-reduced for walls_periodic
         self._assembler = self.space if self.space is not None else ConstrainedSpace(self.W)
+        self.A, self.rhs, self._x = self._assembler.system(self._a, self._L, self.w)
         if math.isnan(state.S0):
             state.S0 = self.area()
 
