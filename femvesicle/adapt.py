@@ -64,9 +64,28 @@ MAX_LEVELS = 12
 #: many of its own longest edges (0 already refines every cell whose midpoint is in the
 #: band; 0.5 adds a half-cell buffer per level: 2D +10% vertices, 3D +44%).
 MARGIN_CELLS = 0.5
+#: re-meshing snaps the membrane crossings to a grid of this many h_membrane
+#: (MembraneDistance ``quantum``): the band widens by √d/2 of it (2D 0.18 h, 3D 0.22 h)
+#: and the new mesh no longer depends on round-off in φ (the rank count).
+SNAP_CELLS = 0.25
 
 
 # ---------------------------------------------------------------- geometry helpers
+def mesh_checksum(msh) -> str:
+    """SHA-1 (12 hex digits) of the mesh's geometry nodes, sorted and rounded to 1e-12:
+    the same for the same mesh on any number of ranks (collective)."""
+    import hashlib
+
+    n = msh.geometry.index_map().size_local
+    x = msh.comm.gather(np.round(msh.geometry.x[:n], 12), root=0)
+    digest = None
+    if msh.comm.rank == 0:
+        x = np.vstack(x) + 0.0  # + 0.0: −0.0 → 0.0
+        x = x[np.lexsort(x.T[::-1])]
+        digest = hashlib.sha1(np.ascontiguousarray(x).tobytes()).hexdigest()[:12]
+    return msh.comm.bcast(digest, root=0)
+
+
 def _cell_vertex_coords(msh, owned_only=True):
     tdim = msh.topology.dim
     imap = msh.topology.index_map(tdim)
@@ -120,12 +139,17 @@ class PointsDistance:
 
     ``points`` (N, 3), the same on every rank.  ``__call__(x)`` takes (N, 3) or (3, N)
     points and returns the unsigned distance (inf if there are no points).  Its
-    accuracy is the spacing of the points, ample for a band several cells wide."""
+    accuracy is the spacing of the points, ample for a band several cells wide.
+    ``slack``: how far the points may be from the membrane they stand for (snapped
+    points, :class:`MembraneDistance`); the distance returned is d − slack (≥ 0), so a
+    band measured with it never misses the membrane, and the gmsh remesher widens its
+    band by ``slack``."""
 
-    def __init__(self, points):
+    def __init__(self, points, slack: float = 0.0):
         from scipy.spatial import cKDTree
 
         self.points = np.asarray(points, dtype=float).reshape(-1, 3)
+        self.slack = float(slack)
         self.tree = cKDTree(self.points) if len(self.points) else None
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
@@ -134,7 +158,8 @@ class PointsDistance:
             x = x.T
         if self.tree is None:
             return np.full(len(x), np.inf)
-        return self.tree.query(x)[0]
+        d = self.tree.query(x)[0]
+        return np.maximum(d - self.slack, 0.0) if self.slack else d
 
 
 class MembraneDistance(PointsDistance):
@@ -142,10 +167,19 @@ class MembraneDistance(PointsDistance):
     edge crossings.
 
     The crossing points of the owned cells' edges are all-gathered (every rank holds
-    the same set, so the result does not depend on the partition); their spacing is
-    ~h_membrane."""
+    the same set); their spacing is ~h_membrane.
 
-    def __init__(self, phi):
+    ``quantum`` q (a length, e.g. h_membrane / 4): the crossings are replaced by the
+    centres of the cells of the grid qℤᵈ that hold one (each once), and ``slack`` =
+    √d q / 2. φ differs between partitions, and from run to run, by solver round-off,
+    which moves every crossing by ~1e-12–1e-9; rounding the crossings to a fixed number
+    of digits still changes some of thousands of them, and the gmsh mesh reacts to any
+    change of its sizes. A grid cell changes only for a crossing within that distance
+    of a grid plane (probability ~ N · 1e-9 / q per re-mesh), so the point set, and the
+    mesh built from it, is the same on any number of ranks. Without ``quantum`` the raw
+    crossings are kept (rounded to 1e-10)."""
+
+    def __init__(self, phi, quantum: float | None = None):
         V = phi.function_space
         msh = V.mesh
         comm = msh.comm
@@ -177,11 +211,21 @@ class MembraneDistance(PointsDistance):
         # by round-off (~1e-15), and the gmsh mesh reacts to any change of its sizes;
         # rounded, the gathered set is the same on any number of ranks but for values
         # within 1e-15 of a rounding boundary.
-        pts = np.round(pts, 10)
-        pts = np.unique(pts, axis=0) if len(pts) else pts.reshape(0, 3)
+        if quantum is None:
+            pts = np.round(pts, 10)
+            pts = np.unique(pts, axis=0) if len(pts) else pts.reshape(0, 3)
+            slack = 0.0
+        else:
+            if not quantum > 0:
+                raise ValueError(f"MembraneDistance: quantum = {quantum!r} must be > 0")
+            cells = np.unique(np.floor(pts / quantum).astype(np.int64), axis=0).reshape(-1, 3)
+            pts = (cells + 0.5) * quantum  # exact function of the integers: same on every rank
+            pts[:, tdim:] = 0.0  # 2D: z stays 0
+            slack = math.sqrt(tdim) * quantum / 2
+        self.quantum = quantum
         allp = comm.allgather(pts)
         allp = np.vstack(allp) if allp else np.zeros((0, 3))
-        super().__init__(np.unique(allp, axis=0) if len(allp) else allp)
+        super().__init__(np.unique(allp, axis=0) if len(allp) else allp, slack)
 
 
 def surface_points(vesicle, dim: int, spacing: float) -> np.ndarray:
@@ -285,7 +329,7 @@ def adapted_mesh(comm, cfg, distance, band_width=None, margin_cells: float = MAR
     info = {"remesher": "refine", "levels": levels, "base_levels": k, "base_cells_per_axis": n,
             "cells": msh.topology.index_map(tdim).size_global,
             "vertices": msh.topology.index_map(0).size_global,
-            "seconds": time.perf_counter() - t0}
+            "seconds": time.perf_counter() - t0, "checksum": mesh_checksum(msh)}
     return msh, ft, info
 
 
@@ -310,14 +354,16 @@ def gmsh_mesh(comm, cfg, distance, band_width=None):
         raise TypeError(f"gmsh_mesh: distance {distance!r} has no .points (the membrane points "
                         "the size is measured from): use MembraneDistance, AnalyticDistance or PointsDistance")
     points = np.asarray(distance.points, dtype=float)
+    slack = float(getattr(distance, "slack", 0.0))
+    band = band + slack  # snapped points: the band still covers the true membrane's
     t0 = time.perf_counter()
     msh, _, ft = build_box_mesh(comm, m.dim, m.half_lengths, m.h_membrane, m.h_bulk, band,
                                 refine="band", rank=0, periodic=periodic, membrane_points=points)
     tdim = msh.topology.dim
     info = {"remesher": "gmsh", "membrane_points": len(points), "periodic": periodic,
-            "cells": msh.topology.index_map(tdim).size_global,
+            "band_width": band, "cells": msh.topology.index_map(tdim).size_global,
             "vertices": msh.topology.index_map(0).size_global,
-            "seconds": time.perf_counter() - t0}
+            "seconds": time.perf_counter() - t0, "checksum": mesh_checksum(msh)}
     return msh, ft, info
 
 
@@ -473,7 +519,7 @@ def remesh(state, cfg, project_velocity=None, remesher=None, **mesh_kwargs):
     ``new.extras["remesh"]`` (and ``new.extras["transfer"]``)."""
     comm = state.comm
     t0 = time.perf_counter()
-    dist = MembraneDistance(state.phi)
+    dist = MembraneDistance(state.phi, quantum=SNAP_CELLS * cfg.mesh.h_membrane)
     msh, ft, info = membrane_mesh(comm, cfg, dist, remesher, **mesh_kwargs)
     t_mesh = time.perf_counter() - t0
     new = transfer_state(state, msh, ft, cfg, project_velocity=project_velocity)
@@ -488,9 +534,9 @@ def remesh(state, cfg, project_velocity=None, remesher=None, **mesh_kwargs):
         how = (f"{info['levels']} levels" if info["remesher"] == "refine"
                else f"{info['membrane_points']} membrane points")
         log.info("remesh (%s) at step %d (t = %g): %d -> %d P1 dofs, %d -> %d cells, %s, "
-                 "mesh %.2f s, total %.2f s", info["remesher"], state.step, state.t,
+                 "mesh %.2f s, total %.2f s, mesh checksum %s", info["remesher"], state.step, state.t,
                  rep["dofs_before"]["P1"], rep["dofs_after"]["P1"], rep["dofs_before"]["cells"],
-                 rep["dofs_after"]["cells"], how, t_mesh, rep["seconds_total"])
+                 rep["dofs_after"]["cells"], how, t_mesh, rep["seconds_total"], info["checksum"])
         ri = rep["rel_change_interpolated"]
         log.info("remesh: int phi %.12g -> %.12g (interp. rel. change %.2e), int zeta c %.12g -> %.12g "
                  "(%.2e), area %.10g -> %.10g (%.2e); nudged points %d",
@@ -508,4 +554,4 @@ def remesh(state, cfg, project_velocity=None, remesher=None, **mesh_kwargs):
 __all__ = ["adapted_mesh", "adapted_mesh_from_config", "base_mesh", "wall_facet_tags", "gmsh_mesh",
            "membrane_mesh", "REMESHERS", "surface_points", "PointsDistance",
            "MembraneDistance", "AnalyticDistance", "BandMonitor", "needs_remesh", "RemeshPolicy",
-           "remesh", "uniform_dofs"]
+           "remesh", "uniform_dofs", "mesh_checksum", "SNAP_CELLS"]

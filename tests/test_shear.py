@@ -94,6 +94,38 @@ def test_tank_treading_approach_fast(tmp_path):
     assert np.abs(d["area"] / d["area"][0] - 1).max() < 2e-3
 
 
+@pytest.mark.mpi
+def test_remeshed_run_independent_of_rank_count(shared_tmp):
+    """Shear with re-meshing (mesh.adapt, every 40 steps) on all ranks and on one rank
+    alone: the same meshes (checksums of the sorted nodes) and diagnostics to 1e-8
+    relative, as on a fixed mesh. Why the meshes are the same: the gmsh remesher builds
+    them on rank 0 from the membrane crossings snapped to a grid of h/4
+    (adapt.SNAP_CELLS), which solver round-off in φ does not move (raw crossings, rounded
+    to 1e-10, gave 3865 or 3879 vertices for φ perturbed by 1e-10; measured 2.3e-5 apart
+    in the area). With the same meshes only solver round-off and summation order differ
+    (measured 1.2e-9 worst, E_bend, over 3 re-meshes)."""
+    comm = MPI.COMM_WORLD
+    cfg = config.load(TT, ["time.t_end=0.12", "output.every=20", "mesh.adapt=true",
+                           "mesh.remesh_every=40"])
+    run(cfg, out=shared_tmp / "all_ranks", quiet=True)
+    if comm.rank == 0:
+        run(cfg, out=shared_tmp / "one_rank", quiet=True, comm=MPI.COMM_SELF)
+    comm.barrier()
+    a = read_csv(shared_tmp / "all_ranks" / "diagnostics.csv")
+    b = read_csv(shared_tmp / "one_rank" / "diagnostics.csv")
+
+    def checksums(name):
+        log = (shared_tmp / name / "run.log").read_text()
+        return [line.split("mesh checksum ")[1].strip() for line in log.splitlines()
+                if "INFO remesh (" in line]
+
+    assert len(checksums("one_rank")) == 3
+    assert checksums("all_ranks") == checksums("one_rank")
+    for k in a:
+        scale = max(np.abs(b[k]).max(), 1e-12)
+        assert np.abs(a[k] - b[k]).max() <= 1e-8 * scale, (k, a[k], b[k])
+
+
 def test_moving_vesicle_stays_in_the_fine_band(tmp_path):
     """Off-centre (y = 0.5, carried along x at ~0.5) and started at −40° (it turns
     through 0° toward its tank-treading tilt): with mesh.adapt the band check logged
