@@ -27,6 +27,14 @@ HERE = Path(__file__).resolve().parent
 COMPARE = ("theta_deg", "area", "reduced_volume", "volume", "E_bend", "E_area", "E_total")
 
 
+def _log_seconds(log: str) -> float:
+    from datetime import datetime
+
+    stamps = [datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f") for line in log.splitlines()
+              if len(line) > 23 and line[:2] == "20"]
+    return (stamps[-1] - stamps[0]).total_seconds()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default=str(HERE.parent / "configs" / "tank_treading_2d.toml"))
@@ -61,9 +69,11 @@ def main() -> None:
     assert np.allclose(u["t"][:n], a["t"][:n]), "output times differ"
     for name in cases:
         log = (out / name / "run.log").read_text()
+        if name not in seconds:  # --reuse: wall time between the log's first and last lines
+            seconds[name] = _log_seconds(log) / round(cfg0.time.t_end / cfg0.time.dt)
         remeshes = log.count("INFO remesh (")
         dofs = [line for line in log.splitlines() if "INFO mesh:" in line][:1]
-        per_step = f"{seconds[name]:.3f} s/step (incl. output, re-meshing), " if name in seconds else ""
+        per_step = f"{seconds[name]:.3f} s/step (incl. output, re-meshing), "
         print(f"{name}: {per_step}{remeshes} re-meshes; {dofs[0].split('INFO')[-1].strip() if dofs else ''}")
     print(f"t in [0, {u['t'][n - 1]:g}], {n} rows")
     for k in COMPARE:

@@ -522,7 +522,8 @@ def remesh(state, cfg, project_velocity=None, remesher=None, **mesh_kwargs):
     dist = MembraneDistance(state.phi, quantum=SNAP_CELLS * cfg.mesh.h_membrane)
     msh, ft, info = membrane_mesh(comm, cfg, dist, remesher, **mesh_kwargs)
     t_mesh = time.perf_counter() - t0
-    new = transfer_state(state, msh, ft, cfg, project_velocity=project_velocity)
+    new = transfer_state(state, msh, ft, cfg, project_velocity=project_velocity,
+                         phi_transfer=cfg.mesh.phi_transfer)
     tr = new.extras["transfer"]
     rep = {"dofs_before": _dofs(state), "dofs_after": _dofs(new), "mesh": info,
            "seconds_mesh": t_mesh, "seconds_total": time.perf_counter() - t0,

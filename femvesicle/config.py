@@ -3,7 +3,7 @@
 Sections and keys (defaults follow ../shared/MODEL.md, case V2, unless noted)::
 
     [mesh]        dim, half_lengths, h_membrane, h_bulk, band_width, refine, adapt,
-                  remesher, remesh_every, degree
+                  remesher, remesh_every, phi_transfer, degree
     [vesicle]     shape, radius, axes, center, angle_deg, profile
     [composition] init, a_ld, seed, caps, n_domains
     [physics]     Re, Ca, Pe, Pe_Gamma, Cn, Cs, kappa_B, sigma_S, M_s, xi, gamma,
@@ -43,6 +43,7 @@ class MeshConfig:
     adapt: bool = False  # re-mesh around the current membrane when it nears the band's edge
     remesher: str = "gmsh"  # with adapt: "gmsh" (graded band mesh) or "refine" (Plaza-refined structured box)
     remesh_every: int = 0  # with adapt: also re-mesh every this many steps (0: only on the band check)
+    phi_transfer: str = "profile"  # with adapt: "profile" (interpolate atanh phi) or "nodal" (phi itself)
     degree: int = 1  # Lagrange degree of the scalar phase-field fields (phi, omega, g, c, omega_c, lam)
 
 
@@ -145,6 +146,7 @@ SECTIONS = {f.name: f.default_factory for f in fields(Config)}  # type: ignore[m
 CHOICES = {
     ("mesh", "refine"): ("band", "uniform"),
     ("mesh", "remesher"): ("gmsh", "refine"),
+    ("mesh", "phi_transfer"): ("profile", "nodal"),
     ("vesicle", "shape"): ("circle", "ellipse", "sphere", "ellipsoid"),
     ("vesicle", "profile"): ("equilibrium", "paper"),
     ("composition", "init"): ("uniform", "random", "caps", "domains"),

@@ -84,12 +84,15 @@ def run(cfg=None, out: str | Path | None = None, quiet: bool = False, overwrite:
                         raise SolverError(f"non-finite fields after step {k} (t = {k * dt:.6g}); "
                                           f"nothing of this step was written; reduce time.dt")
                     state.step, state.t = k, k * dt
-                    if run.policy is not None and run.policy.due(state):
-                        run.remesh(writer)
+                    due = k < n and run.policy is not None and run.policy.due(state)
                     if k % cfg.output.every == 0 or k == n:
-                        bar.update(state.t, dt, run.output(writer))
+                        bar.update(state.t, dt, run.output(writer, remesh_next=due))
                     else:
                         bar.update(state.t, dt)
+                    # after the output: a row describes the solved state, not the
+                    # transferred one (whose ω, g are interpolated until the next step)
+                    if due:
+                        run.remesh(writer)
     logger.info("done: %d output rows in %s", len(run.rows), out)
     return RunResult(out=out, rows=run.rows, state=run.state)
 
@@ -110,19 +113,22 @@ class _Run:
     def start(self) -> None:
         self.steps = make_stepper(self.state, self.cfg)
 
-    def output(self, writer) -> dict:
+    def output(self, writer, remesh_next: bool = False) -> dict:
         row = self.diag.row(self.state)
         self.rows.append(row)
         writer.write_row(row)
         writer.write_fields(self.state)
         if self.policy is not None:  # the band check, on record at every output
-            m = self.policy.monitor
-            r = m.check(self.state)
-            logger.info("band check at t = %g: membrane cells (|phi| < %g) up to %.2f h_membrane "
-                        "(limit %g), %d of %d coarser", self.state.t, m.phi_threshold,
-                        r["max_cell_size_over_h"], m.size_factor, r["n_coarse_cells"],
-                        r["n_membrane_cells"])
+            self._log_band_check("at t = %g" % self.state.t, "; re-meshing now" if remesh_next else "")
         return row
+
+    def _log_band_check(self, when: str, note: str = "") -> None:
+        m = self.policy.monitor
+        r = m.check(self.state)
+        logger.info("band check %s: membrane cells (|phi| < %g) up to %.2f h_membrane "
+                    "(limit %g), %d of %d coarser%s", when, m.phi_threshold,
+                    r["max_cell_size_over_h"], m.size_factor, r["n_coarse_cells"],
+                    r["n_membrane_cells"], note)
 
     def remesh(self, writer) -> None:
         """Refine around the current membrane, move every field (∫φ, ∫ζ_φ c restored),
@@ -136,3 +142,4 @@ class _Run:
         self.diag = Diagnostics(self.state, self.cfg)
         self.steps = make_stepper(self.state, self.cfg)
         writer.new_mesh(self.state.mesh)
+        self._log_band_check("after re-meshing at t = %g" % self.state.t)

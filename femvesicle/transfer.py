@@ -446,8 +446,23 @@ def divergence_free_projection(u: fem.Function, boundary_dofs=None, solver: str 
 SCALARS = ("phi", "omega", "g", "c", "omega_c", "p", "lam")
 
 
+#: |φ| beyond which phi_transfer = "profile" interpolates φ itself (atanh is flat-topped)
+PROFILE_CLIP = 1.0 - 1e-6
+PHI_TRANSFERS = ("profile", "nodal")
+
+
+def profile_split(phi_values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """φ = tanh(ψ) + r with ψ = atanh(clip(φ, ±PROFILE_CLIP)): (ψ, r).
+
+    Across the membrane φ ≈ tanh(d / (√2 ε)) (d the signed distance), so ψ is nearly
+    linear there and its nodal interpolant nearly exact, where φ's own interpolant
+    misses the profile's curvature φ'' ~ 1/ε². r ≠ 0 only where |φ| > PROFILE_CLIP."""
+    clipped = np.clip(phi_values, -PROFILE_CLIP, PROFILE_CLIP)
+    return np.arctanh(clipped), phi_values - clipped
+
+
 def transfer_state(state: State, new_mesh, new_facet_tags, cfg, restore: bool = True,
-                   project_velocity=None) -> State:
+                   project_velocity=None, phi_transfer: str = "profile") -> State:
     """A State on ``new_mesh`` with every field of ``state`` interpolated onto it.
 
     Moves phi, omega, g, c, omega_c, p, lam (P1) and u (P2), and t, step, S0, extras.
@@ -455,6 +470,8 @@ def transfer_state(state: State, new_mesh, new_facet_tags, cfg, restore: bool = 
     (:func:`restore_conservation`).  ``project_velocity``: None → our
     :func:`divergence_free_projection` (skipped when u ≡ 0); a callable
     ``f(new_state) -> dict`` (e.g. the fluid step's own projection); False → none.
+    ``phi_transfer``: "profile" interpolates ψ = atanh φ and r (:func:`profile_split`)
+    and sets φ = tanh ψ + r; "nodal" interpolates φ itself.
     The report is ``new.extras["transfer"]`` (conserved quantities before, after the
     interpolation, after restoration; nudged points; divergence norms; timings).
     """
@@ -462,8 +479,18 @@ def transfer_state(state: State, new_mesh, new_facet_tags, cfg, restore: bool = 
     t0 = time.perf_counter()
     before = conserved(state, eps)
     new = State.on_mesh(new_mesh, new_facet_tags)
+    if phi_transfer not in PHI_TRANSFERS:
+        raise ValueError(f"phi_transfer = {phi_transfer!r} must be one of {', '.join(PHI_TRANSFERS)}")
     srcs = [getattr(state, n) for n in SCALARS]
-    loc = transfer_many(srcs, new.V, out=[getattr(new, n) for n in SCALARS])[1]
+    outs = [getattr(new, n) for n in SCALARS]
+    if phi_transfer == "profile":
+        psi, r = fem.Function(state.V), fem.Function(state.V)
+        psi.x.array[:], r.x.array[:] = profile_split(state.phi.x.array)
+        psi_new, r_new = fem.Function(new.V), fem.Function(new.V)
+        srcs, outs = srcs[1:] + [psi, r], outs[1:] + [psi_new, r_new]
+    loc = transfer_many(srcs, new.V, out=outs)[1]
+    if phi_transfer == "profile":
+        new.phi.x.array[:] = np.tanh(psi_new.x.array) + r_new.x.array
     uloc = transfer_many([state.u], new.Vu, out=[new.u])[1]
     t_interp = time.perf_counter() - t0
     new.t, new.step, new.S0 = state.t, state.step, state.S0

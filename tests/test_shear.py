@@ -129,13 +129,30 @@ def test_remeshed_run_independent_of_rank_count(shared_tmp):
 def test_moving_vesicle_stays_in_the_fine_band(tmp_path):
     """Off-centre (y = 0.5, carried along x at ~0.5) and started at −40° (it turns
     through 0° toward its tank-treading tilt): with mesh.adapt the band check logged
-    at every output never sees membrane cells (|φ| < 0.9) coarser than 1.5 h_membrane,
-    and it has re-meshed at least once (measured: at t = 1.0, largest 1.57 h)."""
-    cfg = config.load(TT, ["vesicle.center=[0.0, 0.5]", "vesicle.angle_deg=-40",
-                           "mesh.adapt=true", "time.t_end=1.1", "output.every=50"])
-    run(cfg, out=tmp_path / "move", quiet=True, comm=MPI.COMM_SELF)
-    log = (tmp_path / "move" / "run.log").read_text().splitlines()
+    at every output and after every re-mesh never sees membrane cells (|φ| < 0.9)
+    coarser than 1.5 h_membrane, except at a step that re-meshes at once (the monitor
+    fired on it), and it has re-meshed at least once (measured: at t = 1.0, largest 1.57 h)."""
+    assert_stays_in_band(TT, tmp_path / "move", ["vesicle.center=[0.0, 0.5]", "vesicle.angle_deg=-40",
+                                                 "time.t_end=1.1", "output.every=50"],
+                         n_outputs=23, min_remeshes=1)
+
+
+def assert_stays_in_band(config_path, out, overrides, n_outputs, min_remeshes):
+    """Run with mesh.adapt (1 rank) and check the band-check lines of run.log: every one
+    ≤ 1.5 h_membrane unless it says "re-meshing now", then ≤ 1.5 after that re-mesh.
+    Returns (sizes at the outputs, sizes after the re-meshes)."""
+    cfg = config.load(config_path, ["mesh.adapt=true"] + list(overrides))
+    run(cfg, out=out, quiet=True, comm=MPI.COMM_SELF)
+    log = (out / "run.log").read_text().splitlines()
+
+    def size(line):
+        return float(line.split("up to ")[1].split(" h_membrane")[0])
+
     checks = [line for line in log if "band check at t" in line]
-    sizes = [float(line.split("up to ")[1].split(" h_membrane")[0]) for line in checks]
-    assert len(checks) == 23 and max(sizes) <= 1.5, sizes
-    assert sum("INFO remesh (" in line for line in log) >= 1
+    after = [size(line) for line in log if "band check after re-meshing" in line]
+    assert len(checks) == n_outputs, len(checks)
+    for line in checks:
+        assert size(line) <= 1.5 or line.endswith("re-meshing now"), line
+    assert len(after) >= min_remeshes and max(after) <= 1.5, after
+    assert sum("INFO remesh (" in line for line in log) == len(after)
+    return [size(line) for line in checks], after

@@ -258,23 +258,40 @@ def test_same_result_on_any_number_of_ranks():
 
 
 def test_phi_on_new_mesh_matches_analytic_profile():
-    """Transferring the initial φ equals interpolating the analytic profile on the new
-    mesh up to the source's P1 interpolation error: ‖φ − I_h φ‖∞ ≤ R²/2 |D²φ|∞ (Waldron;
-    R the circumradius, e/√3 for near-equilateral cells, e ≤ 1.5 h in the gmsh band),
-    |D²φ| ≤ |φ''| + |φ'| κ_max = 0.385/ε² + κ_max/(√2 ε), κ_max = 1/0.7² for the ellipse.
-    At h = ε = 0.05: bound 0.17, measured 0.045."""
+    """Transferring the initial φ against interpolating the analytic profile on the new
+    mesh. "nodal" (φ interpolated) is within the source's P1 interpolation error:
+    ‖φ − I_h φ‖∞ ≤ R²/2 |D²φ|∞ (Waldron; R the circumradius, e/√3 for near-equilateral
+    cells, e ≤ 1.5 h in the gmsh band), |D²φ| ≤ |φ''| + |φ'| κ_max = 0.385/ε² +
+    κ_max/(√2 ε), κ_max = 1/0.7² for the ellipse; at h = ε = 0.05: bound 0.17, measured
+    0.045. "profile" (ψ = atanh φ interpolated, nearly linear across the membrane) is at
+    least 4x closer (measured 0.0074, 6x; at h = ε/2 0.0021 against 0.017, 8x)."""
     cfg = _cfg()
     st = _state(COMM, cfg)
     m2, ft2, _ = adapt.adapted_mesh_from_config(COMM, cfg)
-    new = transfer.transfer_state(st, m2, ft2, cfg, restore=False)
     ref = State.on_mesh(m2, ft2)
     set_phi(ref, cfg)
-    err = COMM.allreduce(np.abs(new.phi.x.array - ref.phi.x.array).max(), op=MPI.MAX)
+    err = {}
+    for mode in transfer.PHI_TRANSFERS:
+        new = transfer.transfer_state(st, m2, ft2, cfg, restore=False, phi_transfer=mode)
+        err[mode] = COMM.allreduce(np.abs(new.phi.x.array - ref.phi.x.array).max(), op=MPI.MAX)
     h, eps = cfg.mesh.h_membrane, cfg.interface.eps_phi
     d2 = 0.385 / eps**2 + (1 / 0.7**2) / (math.sqrt(2) * eps)
     bound = (1.5 * h) ** 2 / 3 / 2 * d2
     print("max |phi_transfer - phi_analytic|", err, "bound", bound)
-    assert err <= bound
+    assert err["nodal"] <= bound
+    assert err["profile"] <= err["nodal"] / 4
+
+
+def test_profile_split_inverts_and_keeps_overshoot():
+    """φ = tanh ψ + r exactly, r = 0 for |φ| ≤ PROFILE_CLIP, and an overshoot |φ| > 1
+    (Cahn–Hilliard profiles overshoot by ~1e-3) is kept in r."""
+    phi = np.array([-1.002, -1.0, -0.999999, -0.5, 0.0, 0.3, 0.9999999, 1.0, 1.0015])
+    psi, r = transfer.profile_split(phi)
+    assert np.all(np.isfinite(psi))
+    assert np.abs(np.tanh(psi) + r - phi).max() <= 1e-15
+    inside = np.abs(phi) <= transfer.PROFILE_CLIP
+    assert np.all(r[inside] == 0)
+    assert r[-1] == pytest.approx(1.0015 - transfer.PROFILE_CLIP) and r[0] == pytest.approx(-1.002 + transfer.PROFILE_CLIP)
 
 
 @pytest.mark.mpi
