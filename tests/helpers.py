@@ -36,3 +36,26 @@ def symmetric_state(comm, cfg, lo, hi, degree=1, band_eps=6.0, h_bulk=0.2, omega
     st.c.x.array[:] = -1.0
     set_omega(st, cfg, method=omega)
     return st
+
+
+def run_on_all_ranks_and_one(cfg, folder):
+    """Run cfg on COMM_WORLD into folder/all_ranks and on rank 0 alone (COMM_SELF) into
+    folder/one_rank (``folder`` the same on every rank); returns both diagnostics CSVs."""
+    from femvesicle.io import read_csv
+    from femvesicle.run import run
+
+    comm = MPI.COMM_WORLD
+    run(cfg, out=folder / "all_ranks", quiet=True)
+    if comm.rank == 0:
+        run(cfg, out=folder / "one_rank", quiet=True, comm=MPI.COMM_SELF)
+    comm.barrier()
+    return read_csv(folder / "all_ranks" / "diagnostics.csv"), read_csv(folder / "one_rank" / "diagnostics.csv")
+
+
+def assert_same_columns(a, b, rtol, columns=None):
+    """Every column of two diagnostics tables within rtol × max|b[k]| (floor 1e-12)."""
+    import numpy as np
+
+    for k in columns if columns is not None else a:
+        scale = max(np.abs(b[k]).max(), 1e-12)
+        assert np.abs(a[k] - b[k]).max() <= rtol * scale, (k, a[k], b[k])

@@ -16,7 +16,7 @@ from femvesicle.cli import main
 from femvesicle.diagnostics import COLUMNS
 from femvesicle.io import OutputError, RunWriter, read_csv
 from femvesicle.run import run
-from helpers import setup
+from helpers import assert_same_columns, run_on_all_ranks_and_one, setup
 
 FAST = ["mesh.h_membrane=0.05", "mesh.h_bulk=0.25"]
 
@@ -199,12 +199,5 @@ def test_diagnostics_independent_of_rank_count(shared_tmp):
     over = FAST + ["time.t_end=0.04", "time.dt=0.01", "output.every=2", "composition.a_ld=0.6",
                    "physics.kappa_B=0.5", "vesicle.angle_deg=20"]
     cfg = config.load(overrides=over)
-    run(cfg, out=shared_tmp / "all_ranks", quiet=True)
-    if comm.rank == 0:
-        run(cfg, out=shared_tmp / "one_rank", quiet=True, comm=MPI.COMM_SELF)
-    comm.barrier()
-    a = read_csv(shared_tmp / "all_ranks" / "diagnostics.csv")
-    b = read_csv(shared_tmp / "one_rank" / "diagnostics.csv")
-    for k in COLUMNS:
-        scale = max(np.abs(b[k]).max(), 1e-12)
-        assert np.abs(a[k] - b[k]).max() <= 1e-8 * scale, (k, a[k], b[k])
+    a, b = run_on_all_ranks_and_one(cfg, shared_tmp)
+    assert_same_columns(a, b, 1e-8, COLUMNS)

@@ -15,6 +15,7 @@ from femvesicle.io import read_csv
 from femvesicle.membrane import MembraneStep
 from femvesicle.meshes.box import mesh_from_config
 from femvesicle.run import run
+from helpers import assert_same_columns, run_on_all_ranks_and_one
 
 TT = Path(__file__).resolve().parent.parent / "configs" / "tank_treading_2d.toml"
 
@@ -104,15 +105,9 @@ def test_remeshed_run_independent_of_rank_count(shared_tmp):
     to 1e-10, gave 3865 or 3879 vertices for φ perturbed by 1e-10; measured 2.3e-5 apart
     in the area). With the same meshes only solver round-off and summation order differ
     (measured 1.2e-9 worst, E_bend, over 3 re-meshes)."""
-    comm = MPI.COMM_WORLD
     cfg = config.load(TT, ["time.t_end=0.12", "output.every=20", "mesh.adapt=true",
                            "mesh.remesh_every=40"])
-    run(cfg, out=shared_tmp / "all_ranks", quiet=True)
-    if comm.rank == 0:
-        run(cfg, out=shared_tmp / "one_rank", quiet=True, comm=MPI.COMM_SELF)
-    comm.barrier()
-    a = read_csv(shared_tmp / "all_ranks" / "diagnostics.csv")
-    b = read_csv(shared_tmp / "one_rank" / "diagnostics.csv")
+    a, b = run_on_all_ranks_and_one(cfg, shared_tmp)
 
     def checksums(name):
         log = (shared_tmp / name / "run.log").read_text()
@@ -121,9 +116,7 @@ def test_remeshed_run_independent_of_rank_count(shared_tmp):
 
     assert len(checksums("one_rank")) == 3
     assert checksums("all_ranks") == checksums("one_rank")
-    for k in a:
-        scale = max(np.abs(b[k]).max(), 1e-12)
-        assert np.abs(a[k] - b[k]).max() <= 1e-8 * scale, (k, a[k], b[k])
+    assert_same_columns(a, b, 1e-8)
 
 
 def test_moving_vesicle_stays_in_the_fine_band(tmp_path):
