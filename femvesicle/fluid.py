@@ -331,16 +331,38 @@ class FluidStep:
 
     def velocity_update(self, dt: float) -> None:
         """uⁿ⁺¹ = ũ − Δt∇p̃ (L² projection onto P2, wall values imposed), pⁿ⁺¹ = pⁿ + p̃."""
+        self._update_u(dt)
+        self.state.p.x.array[:] += self.p_tilde.x.array
+        if self.pressure_update == "rotational":
+            self.state.p.x.array[:] += self._p_rot.x.array
+        self._mean_p.shift()
+
+    def _update_u(self, dt: float) -> None:
+        """state.u = ũ − Δt∇p̃ (L² projection onto P2, wall values imposed)."""
         self.dt.value = dt
         bu = self.boundary.velocity
         bu.rhs(self._L_m, self._b_m, self._a_m, self.boundary.bcs_u)
         self.iterations["update"] = solve(self._ksp_m, self._b_m, self._x_m, "velocity update")
         bu.finish(self._x_m)
         bu.copy(self._x_m, self.state.u)
-        self.state.p.x.array[:] += self.p_tilde.x.array
-        if self.pressure_update == "rotational":
-            self.state.p.x.array[:] += self._p_rot.x.array
-        self._mean_p.shift()
+
+    def project(self) -> dict:
+        """Make state.u as divergence free as a projection step leaves it (after a re-mesh,
+        where the interpolated u is not): ũ = u, Δp̃ = ∇·ũ/Δt (∂p̃/∂n = 0, zero mean),
+        u = ũ − Δt∇p̃ with the walls' values and the periodic constraints; p is left
+        alone. Returns transfer.divergence_norms of u before and after."""
+        from femvesicle.transfer import divergence_norms
+
+        dt = self.cfg.time.dt
+        before = divergence_norms(self.state.u)
+        self.u_tilde.x.array[:] = self.state.u.x.array
+        mode, self.pressure_update = self.pressure_update, "incremental"  # no μ∇·ũ term in p
+        try:
+            self.pressure_correction(dt)
+        finally:
+            self.pressure_update = mode
+        self._update_u(dt)
+        return {"before": before, "after": divergence_norms(self.state.u)}
 
     def advance(self, dt: float) -> dict:
         """One projection step n → n+1 (the three sub-steps); returns KSP iterations by sub-step."""

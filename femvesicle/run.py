@@ -134,12 +134,22 @@ class _Run:
         """Refine around the current membrane, move every field (∫φ, ∫ζ_φ c restored),
         rebuild the steps; the field output continues in fields_<k>.xdmf."""
         from femvesicle.adapt import remesh
+        from femvesicle.transfer import divergence_norms
 
-        # Our own divergence-free projection imposes Dirichlet values on every wall:
-        # with periodic walls the next fluid step's projection does that job instead.
-        project = False if self.cfg.physics.boundary == "walls_periodic" else None
-        self.state = remesh(self.state, self.cfg, project_velocity=project)
+        # transfer's own divergence-free projection imposes Dirichlet values on every
+        # wall: with periodic walls the new fluid step's projection (MPC) does the job.
+        periodic = self.cfg.physics.boundary == "walls_periodic"
+        fluid = run_mode(self.cfg) == "coupled"
+        old_div = divergence_norms(self.state.u) if periodic and fluid else None
+        self.state = remesh(self.state, self.cfg, project_velocity=False if periodic else None)
         self.diag = Diagnostics(self.state, self.cfg)
         self.steps = make_stepper(self.state, self.cfg)
+        if old_div is not None:
+            d = {"old": old_div, **self.steps.fluid.project()}
+            self.state.extras["transfer"]["divergence"] = d
+            logger.info("remesh: |div u|_L2 old %.3e, transferred %.3e, projected %.3e "
+                        "(weak %.3e, transferred %.3e, projected %.3e)", d["old"]["div_L2"],
+                        d["before"]["div_L2"], d["after"]["div_L2"], d["old"]["div_weak"],
+                        d["before"]["div_weak"], d["after"]["div_weak"])
         writer.new_mesh(self.state.mesh)
         self._log_band_check("after re-meshing at t = %g" % self.state.t)

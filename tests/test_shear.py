@@ -119,6 +119,25 @@ def test_remeshed_run_independent_of_rank_count(shared_tmp):
     assert_same_columns(a, b, 1e-8)
 
 
+@pytest.mark.mpi
+def test_velocity_projected_after_remesh_with_periodic_walls(shared_tmp):
+    """walls_periodic, re-meshed every 20 steps: the interpolated u is made divergence
+    free by the new fluid step's projection (FluidStep.project, periodic MPC): its weak
+    divergence ‖(∫q_i ∇·u)_i‖ ends below the transferred one and no larger than a
+    projection step leaves it on the old mesh (measured 2.2e-4 → 5.4e-5 against 7.1e-5,
+    and 6.6e-5 → 3.2e-5 against 5.3e-5)."""
+    cfg = config.load(TT, ["time.t_end=0.05", "mesh.adapt=true", "mesh.remesh_every=20",
+                           "output.every=10"])
+    run(cfg, out=shared_tmp / "div", quiet=True)
+    log = (shared_tmp / "div" / "run.log").read_text().splitlines()
+    lines = [line for line in log if "remesh: |div u|_L2" in line]
+    assert len(lines) == 2
+    for line in lines:
+        weak = line.split("(weak ")[1]
+        old, moved, projected = (float(w.split()[-1].rstrip(")")) for w in weak.split(", "))
+        assert projected < moved and projected <= old, line
+
+
 def test_moving_vesicle_stays_in_the_fine_band(tmp_path):
     """Off-centre (y = 0.5, carried along x at ~0.5) and started at −40° (it turns
     through 0° toward its tank-treading tilt): with mesh.adapt the band check logged
