@@ -24,7 +24,7 @@ from femvesicle.io import read_csv
 from femvesicle.run import run
 
 HERE = Path(__file__).resolve().parent
-COMPARE = ("theta_deg", "area", "reduced_volume", "volume", "E_bend", "E_area", "E_total")
+COMPARE = ("theta_deg", "area", "reduced_volume", "volume", "E_bend", "E_line", "E_area", "E_total")
 
 
 def _log_seconds(log: str) -> float:

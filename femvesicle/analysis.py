@@ -21,13 +21,22 @@ def _window(t: np.ndarray, t_from: float) -> np.ndarray:
     return w
 
 
-def unwrap_deg(angle_deg: np.ndarray) -> np.ndarray:
-    """Continuous angle (degrees) from values in (−180, 180]; NaNs are kept."""
+def unwrap_deg(angle_deg: np.ndarray, period: float = 360.0) -> np.ndarray:
+    """Continuous angle (degrees) from values given modulo ``period`` (360: a direction in
+    (−180, 180]; 180: an axis such as theta_deg in (−90, 90]); NaNs are kept. Steps
+    between rows must stay below period / 2."""
     a = np.asarray(angle_deg, dtype=float)
     out = np.full_like(a, np.nan)
     ok = np.isfinite(a)
-    out[ok] = np.degrees(np.unwrap(np.radians(a[ok])))
+    k = 360.0 / period
+    out[ok] = np.degrees(np.unwrap(np.radians(k * a[ok]))) / k
     return out
+
+
+def unwrap_axis_deg(theta_deg: np.ndarray) -> np.ndarray:
+    """The inclination θ of an axis (defined modulo 180°) made continuous: a tumbling
+    vesicle's θ keeps decreasing through −90° instead of jumping to +90°."""
+    return unwrap_deg(theta_deg, period=180.0)
 
 
 @dataclass(frozen=True)

@@ -39,3 +39,15 @@ def test_nan_windows_are_errors():
         analysis.steady_angle(t, np.full(11, np.nan), 0.5)
     with pytest.raises(ValueError, match="fewer than 3"):
         analysis.steady_angle(t, np.zeros(11), 0.95)
+
+
+def test_unwrap_axis_follows_a_tumbling_axis():
+    """θ of an axis is given in (−90, 90]: a steady clockwise turn of 10° per row from
+    45° wraps at −90° to +90°; unwrapped it keeps decreasing, and a direction angle
+    (period 360) is unchanged by the default."""
+    true = 45.0 - 10.0 * np.arange(30)
+    wrapped = (true + 90.0) % 180.0 - 90.0
+    assert np.any(np.diff(wrapped) > 0)
+    assert np.allclose(analysis.unwrap_axis_deg(wrapped), true)
+    direction = (true + 180.0) % 360.0 - 180.0
+    assert np.allclose(analysis.unwrap_deg(direction), true)

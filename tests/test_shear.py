@@ -18,6 +18,7 @@ from femvesicle.run import run
 from helpers import assert_same_columns, run_on_all_ranks_and_one
 
 TT = Path(__file__).resolve().parent.parent / "configs" / "tank_treading_2d.toml"
+TUMBLE = TT.parent / "tumbling_2d.toml"
 
 
 def test_inflow_faces_take_the_upwind_phase():
@@ -147,6 +148,21 @@ def test_moving_vesicle_stays_in_the_fine_band(tmp_path):
     assert_stays_in_band(TT, tmp_path / "move", ["vesicle.center=[0.0, 0.5]", "vesicle.angle_deg=-40",
                                                  "time.t_end=1.1", "output.every=50"],
                          n_outputs=23, min_remeshes=1)
+
+
+@pytest.mark.slow
+def test_tumbling_vesicle_stays_in_the_fine_band(tmp_path):
+    """configs/tumbling_2d.toml (μ_in/μ_out = 30, from 45°, band 3ε, t = 10): θ turns
+    through 0° and past −90° (measured 45° → −137.3°, fastest near −90°), where a
+    tank-treading vesicle (μ_in = μ_out) settles at 26.7°; the band check holds at every
+    output (measured at most 1.46 h) and after each re-mesh (2, at t = 7.0 and 8.8:
+    1.16 h, 1.14 h); the area stays within 2e-3 (measured 1.3e-3)."""
+    assert_stays_in_band(TUMBLE, tmp_path / "tumble", [], n_outputs=201, min_remeshes=2)
+    d = read_csv(tmp_path / "tumble" / "diagnostics.csv")
+    theta = analysis.unwrap_axis_deg(d["theta_deg"])
+    assert np.all(np.diff(theta) < 0), "theta must keep turning clockwise"
+    assert theta[-1] < -120, theta[-1]
+    assert np.abs(d["area"] / d["area"][0] - 1).max() < 2e-3
 
 
 def assert_stays_in_band(config_path, out, overrides, n_outputs, min_remeshes):
