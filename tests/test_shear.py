@@ -98,7 +98,8 @@ def test_tank_treading_approach_fast(tmp_path):
 
 @pytest.mark.mpi
 def test_remeshed_run_independent_of_rank_count(shared_tmp):
-    """Shear with re-meshing (mesh.adapt, every 40 steps) on all ranks and on one rank
+    """Shear with re-meshing (mesh.adapt, every 40 steps, t = 0.14: 3 re-meshes; none at
+    the last step) on all ranks and on one rank
     alone: the same meshes (checksums of the sorted nodes) and diagnostics to 1e-8
     relative, as on a fixed mesh. Why the meshes are the same: the gmsh remesher builds
     them on rank 0 from the membrane crossings snapped to a grid of h/4
@@ -106,7 +107,7 @@ def test_remeshed_run_independent_of_rank_count(shared_tmp):
     to 1e-10, gave 3865 or 3879 vertices for φ perturbed by 1e-10; measured 2.3e-5 apart
     in the area). With the same meshes only solver round-off and summation order differ
     (measured 1.2e-9 worst, E_bend, over 3 re-meshes)."""
-    cfg = config.load(TT, ["time.t_end=0.12", "output.every=20", "mesh.adapt=true",
+    cfg = config.load(TT, ["time.t_end=0.14", "output.every=20", "mesh.adapt=true",
                            "mesh.remesh_every=40"])
     a, b = run_on_all_ranks_and_one(cfg, shared_tmp)
 
