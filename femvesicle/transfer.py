@@ -481,13 +481,14 @@ def transfer_state(state: State, new_mesh, new_facet_tags, cfg, restore: bool = 
     new = State.on_mesh(new_mesh, new_facet_tags)
     if phi_transfer not in PHI_TRANSFERS:
         raise ValueError(f"phi_transfer = {phi_transfer!r} must be one of {', '.join(PHI_TRANSFERS)}")
-    srcs = [getattr(state, n) for n in SCALARS]
-    outs = [getattr(new, n) for n in SCALARS]
-    if phi_transfer == "profile":
+    names = [n for n in SCALARS if not (n == "phi" and phi_transfer == "profile")]
+    srcs = [getattr(state, n) for n in names]
+    outs = [getattr(new, n) for n in names]
+    if phi_transfer == "profile":  # φ itself is not interpolated: its (ψ, r) are
         psi, r = fem.Function(state.V), fem.Function(state.V)
         psi.x.array[:], r.x.array[:] = profile_split(state.phi.x.array)
         psi_new, r_new = fem.Function(new.V), fem.Function(new.V)
-        srcs, outs = srcs[1:] + [psi, r], outs[1:] + [psi_new, r_new]
+        srcs, outs = srcs + [psi, r], outs + [psi_new, r_new]
     loc = transfer_many(srcs, new.V, out=outs)[1]
     if phi_transfer == "profile":
         new.phi.x.array[:] = np.tanh(psi_new.x.array) + r_new.x.array
