@@ -77,11 +77,11 @@ def main():
             f()
             times[k].append(comm.allreduce(time.perf_counter() - t0, op=MPI.MAX))
         steps.fluid.phi_P.x.array[:] = st.phi.x.array
-        its["velocity"].append(steps.fluid.iterations["velocity"])
-        its["pressure"].append(steps.fluid.iterations["pressure"])
-        its["update"].append(steps.fluid.iterations["update"])
-        its["inextensibility"].append(steps.inextensibility.iterations)
-        its["composition"].append(steps.composition.iterations)
+        fl = steps.fluid
+        for k, system in (("velocity", fl.velocity), ("pressure", fl.pressure), ("update", fl.update),
+                          ("inextensibility", steps.inextensibility.system),
+                          ("composition", steps.composition.system)):
+            its[k].append(system.last.iterations)
     ndof = {"phase field (P%d)" % cfg.mesh.degree: st.V.dofmap.index_map.size_global,
             "u (P2 vector)": st.Vu.dofmap.index_map.size_global * st.dim,
             "p (P1)": st.Vp.dofmap.index_map.size_global}
@@ -100,9 +100,8 @@ def main():
             print(f"  {k:16s} {s:9.4f} {it:>8s}")
         print(f"  {'total':16s} {total:9.4f}")
         fl = steps.fluid
-        if hasattr(fl, "assemblies"):
-            print(f"  velocity matrix: {fl.assemblies['velocity']} assemblies, "
-                  f"{fl.velocity_pc.setups} preconditioner builds in {args.steps} steps")
+        print(f"  velocity matrix: {fl.velocity.assemblies} assemblies, "
+              f"{fl.velocity.lag.setups} preconditioner builds in {args.steps} steps")
 
 
 if __name__ == "__main__":

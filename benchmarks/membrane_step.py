@@ -25,8 +25,9 @@ from petsc4py import PETSc
 import dolfinx.fem.petsc  # noqa: F401
 from femvesicle import config, geometry
 from femvesicle.forms import energy as E
-from femvesicle.forms.membrane import mixed_element
+from femvesicle.forms.membrane import bending_variation
 from femvesicle.membrane import MembraneStep
+from femvesicle.initial import set_reference_area
 from femvesicle.meshes.box import mesh_from_config
 from femvesicle.solvers import DIRECT
 from femvesicle.state import State, solve_mass
@@ -39,6 +40,7 @@ def initial_state(cfg):
     st.phi.interpolate(lambda x: np.tanh(-geometry.signed_distance(x, cfg.vesicle, dim) / (math.sqrt(2) * eps)))
     st.c.x.array[:] = -1.0
     solve_mass(E.omega_rhs(st.phi, ufl.TestFunction(st.V), eps), st.V, st.omega)
+    set_reference_area(st, cfg)
     return st
 
 
@@ -54,13 +56,13 @@ class NewtonMembrane:
         v, q, r = ufl.TestFunctions(W)
         phi_n, c_n, u_n = state.phi, state.c, state.u
         grad, inner, dx = ufl.grad, ufl.inner, ufl.dx
-        k, m, dt = E.kappa(c_n, p.kappa_B), E.mobility(phi_n), ref.dt
+        m, dt = E.mobility(phi_n), ref.dt
         b_t = ref._b.out  # b̃ⁿ (projected), shared with the linear step
         b = b_t + ref.tau
+        # the linear step's rows with f'(φ), f''(φ) at the unknown φ: the same definitions
         F = ((phi - phi_n) * v + dt / p.Pe * m * inner(grad(g), grad(v)) + dt * ufl.div(phi_n * u_n) * v) * dx
-        F += (om * q - eta * (E.fprime(phi) * q / eps + eps * inner(grad(phi), grad(q)))) * dx
-        F += (g * r - b * om * r - (k * eta * E.fsecond(phi) / eps**2 * om * r
-                                    + eta * inner(grad(k * om), grad(r))) / p.Ca
+        F += (om * q - E.omega_rhs(phi, q, eps, eta)) * dx
+        F += (g * r - b * om * r - bending_variation(phi, om, c_n, r, p, eps, eta)
               + eta * eps * inner(grad(b_t), grad(phi_n)) * r) * dx
         self.problem = fem.petsc.NonlinearProblem(F, self.w)
         self.solver = NewtonSolver(MPI.COMM_WORLD, self.problem)
@@ -76,15 +78,14 @@ class NewtonMembrane:
     def advance(self, dt):
         ref, s = self.ref, self.state
         ref.dt.value = dt
-        ref.tau.value = (ref.cfg.physics.M_s * (ref.area() - s.S0) / s.S0)
+        ref.tau.value = E.area_tension(ref.area(), s.S0, ref.cfg.physics.M_s)
         ref._b()
-        for mp, f in zip(ref._maps, (s.phi, s.omega, s.g)):  # initial guess: the last step
-            self.w.x.array[mp] = f.x.array
+        sys = ref.system
+        sys.gather(self.w)  # initial guess: the last step
         its, ok = self.solver.solve(self.w)
         assert ok
         self.w.x.scatter_forward()
-        for mp, f in zip(ref._maps, (s.phi, s.omega, s.g)):
-            f.x.array[:] = self.w.x.array[mp]
+        sys.store(self.w)
         return its
 
 
@@ -109,8 +110,8 @@ def run(dim, steps, dt):
             t0 = time.perf_counter()
             n = runner.advance(dt)
             times.append(time.perf_counter() - t0)
-            its.append(n if name == "newton" else step.last_its)
-        out[name] = (np.mean(times[1:]) if steps > 1 else times[0], its, step.n_factorizations)
+            its.append(n if name == "newton" else step.system.last.iterations)
+        out[name] = (np.mean(times[1:]) if steps > 1 else times[0], its, step.system.lag.setups)
         phis[name] = st.phi.x.array.copy()
     diff = comm.allreduce(float(np.abs(phis["direct"] - phis["newton"]).max()), op=MPI.MAX)
     if comm.rank == 0:

@@ -35,9 +35,10 @@ from dolfinx import fem
 from mpi4py import MPI
 from petsc4py import PETSc
 
+from femvesicle.config import choices
 from femvesicle.meshes.box import WALL_TAGS
 
-KINDS = ("walls_periodic", "box_shear")
+KINDS = choices("physics", "boundary")
 
 
 class BoundaryError(ValueError):

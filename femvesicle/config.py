@@ -1,121 +1,163 @@
 """Run configuration: a grouped TOML file loaded into frozen, typed, validated objects.
 
-Sections and keys (defaults follow ../shared/MODEL.md, case V2, unless noted)::
-
-    [mesh]        dim, half_lengths, h_membrane, h_bulk, band_width, refine, adapt,
-                  remesher, remesh_every, phi_transfer, degree
-    [vesicle]     shape, radius, axes, center, angle_deg, profile
-    [composition] init, a_ld, seed, caps, n_domains
-    [physics]     Re, Ca, Pe, Pe_Gamma, Cn, Cs, kappa_B, sigma_S, M_s, xi, gamma,
-                  mu_ratio, flow, fix_membrane
-    [interface]   eps_phi, eps_c, delta_zeta
-    [time]        dt, t_end
-    [output]      every, xdmf
-    [solver]      membrane, composition
-
-Every key is documented in docs/configuration.md. Unknown keys, wrong types and
-out-of-range values raise :class:`ConfigError` naming the key and the allowed
-range; nothing is written before validation passes.
+Each key is declared once, as a field of a section dataclass with :func:`key` (type, default, allowed values
+or range, help text); loading, the per-key checks of :func:`validate`, :func:`describe_keys` and the key reference
+docs/configuration.md derive from it. Adding a key is one line, e.g. ``checkpoint_every: int = key(0, "write
+a checkpoint every this many steps (0: never)", ge=0)``; then ``python -m femvesicle.config --docs >
+docs/configuration.md`` (a test fails while the reference is stale). Checks between keys are explicit in
+:func:`validate`. Errors (:class:`ConfigError`) name the key and the allowed range; nothing is written
+before validation passes.
 """
-from __future__ import annotations
-
 import dataclasses
 import math
+import operator
+import sys
 import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, get_args, get_origin
+from types import UnionType
+from typing import Any, NamedTuple, Union, get_args, get_origin
 
 
 class ConfigError(ValueError):
     """A configuration value is unknown, of the wrong type or out of range."""
 
 
+def key(default, help, *, choices=None, gt=None, ge=None, lt=None, le=None, default_doc=None, doc_range=None):
+    """A key's declaration. Bounds (gt: >, ge: >=, ...) and choices apply to each entry of a tuple key; in a
+    ``float | str`` key bounds apply to numbers, string choices to strings. default_doc: how the docs show a
+    default None (derived when loading); doc_range: constraints with other keys (checked in validate())."""
+    assert help and (gt is None or ge is None) and (lt is None or le is None), "one lower, one upper bound"
+    meta = dict(help=help, choices=choices, gt=gt, ge=ge, lt=lt, le=le, default_doc=default_doc, doc_range=doc_range)
+    if isinstance(default, (list, dict, set)):
+        return field(default_factory=lambda: type(default)(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
 # ---------------------------------------------------------------- sections
 @dataclass(frozen=True)
 class MeshConfig:
-    dim: int = 2  # 2 or 3
-    half_lengths: tuple[float, ...] | None = None  # Omega = prod [-L_i, L_i]; default 2 per axis
-    h_membrane: float = 0.025  # cell size in the band around the membrane
-    h_bulk: float = 0.25  # cell size far from the membrane
-    band_width: float | None = None  # half-width of the refined band; default 6 eps_phi
-    refine: str = "band"  # "band" (refined shell) or "uniform" (h_membrane everywhere)
-    adapt: bool = False  # re-mesh around the current membrane when it nears the band's edge
-    remesher: str = "gmsh"  # with adapt: "gmsh" (graded band mesh) or "refine" (Plaza-refined structured box)
-    remesh_every: int = 0  # with adapt: also re-mesh every this many steps (0: only on the band check)
-    phi_transfer: str = "profile"  # with adapt: "profile" (interpolate atanh phi) or "nodal" (phi itself)
-    degree: int = 1  # Lagrange degree of the scalar phase-field fields (phi, omega, g, c, omega_c, lam)
+    """The box Ω and its mesh, refined in a band around the membrane."""
+    dim: int = key(2, "space dimension", choices=(2, 3))
+    half_lengths: tuple[float, ...] | None = key(None, "Ω = Π[−L_i, L_i]", gt=0, default_doc="[2, 2(, 2)]",
+                                                 doc_range="dim entries")
+    h_membrane: float = key(0.025, "cell size in the band around the membrane (3D: actual edge length)", gt=0,
+                            doc_range="≤ 2 eps_phi")
+    h_bulk: float = key(0.25, "cell size far from the membrane", doc_range="≥ h_membrane")
+    band_width: float | None = key(None, "half-width of the refined band (distance to the initial membrane)",
+                                   gt=0, default_doc="6 eps_phi")
+    refine: str = key("band", "band: the refined shell; uniform: h_membrane everywhere", choices=("band", "uniform"))
+    adapt: bool = key(False, "re-mesh around the current membrane when it nears the band's edge (docs/adaptivity.md)")
+    remesher: str = key("gmsh", "with adapt: how the new mesh is made. gmsh: the graded gmsh band mesh (as the initial "
+                        "mesh) sized by the distance to the current φ = 0 set; refine: a structured box Plaza-refined "
+                        "around it (docs/adaptivity.md)", choices=("gmsh", "refine"))
+    remesh_every: int = key(0, "with adapt: also re-mesh every this many steps (0: only on the band check)", ge=0)
+    phi_transfer: str = key("profile", "with adapt: how φ moves to the new mesh. profile: ψ = atanh φ is interpolated "
+                            "and φ = tanh ψ (the tanh profile is nearly linear in ψ; 5–30× smaller E_bend jump after "
+                            "a re-mesh); nodal: φ itself (docs/adaptivity.md)", choices=("profile", "nodal"))
+    degree: int = key(1, "Lagrange degree of φ, ω, g, c, ω_c, λ (the membrane and composition systems); p stays P1 "
+                      "and u P2 (Taylor–Hood). 2 makes the discrete curvature ω converge on unstructured meshes "
+                      "(docs/choices.md); XDMF output holds P1 interpolants", choices=(1, 2))
 
 
 @dataclass(frozen=True)
 class VesicleConfig:
-    shape: str | None = None  # circle, ellipse (2D); sphere, ellipsoid (3D); default ellipse/ellipsoid
-    radius: float = 1.0  # circle / sphere
-    axes: tuple[float, ...] | None = None  # semi-axes d1, d2(, d3); default (1, 0.7(, 0.7))
-    center: tuple[float, ...] | None = None  # default origin
-    angle_deg: float = 0.0  # rotation of the long axis from x toward the shear direction (y in 2D, z in 3D)
-    profile: str = "equilibrium"  # tanh(r/(sqrt2 eps)); "paper": tanh(r/(2 sqrt2 eps))
+    """The initial membrane. The vesicle plus max(band_width, 4 eps_phi) must fit inside the box."""
+    shape: str | None = key(None, "initial membrane: circle, ellipse in 2D; sphere, ellipsoid in 3D", choices=(
+        "circle", "ellipse", "sphere", "ellipsoid"), default_doc="ellipse (2D) / ellipsoid (3D)")
+    radius: float = key(1.0, "radius of the circle / sphere", gt=0)
+    axes: tuple[float, ...] | None = key(None, "semi-axes d1, d2(, d3) of the ellipse / ellipsoid (d1 along x before "
+                                         "rotation)", gt=0, default_doc="[1, 0.7(, 0.7)]", doc_range="dim entries")
+    center: tuple[float, ...] | None = key(None, "center of the vesicle", default_doc="origin", doc_range="dim entries")
+    angle_deg: float = key(0.0, "rotation of d1 from x toward y (2D) / z (3D), the shear plane", ge=-90, le=90)
+    profile: str = key("equilibrium", "equilibrium: φ = tanh(−d/(√2ε)); paper: the paper's tanh(−d/(2√2ε))",
+                       choices=("equilibrium", "paper"))
 
 
 @dataclass(frozen=True)
 class CompositionConfig:
-    init: str = "caps"  # uniform, random, caps, domains
-    a_ld: float = 0.5  # l_d area fraction (domains: a_lo = 1 - a_ld)
-    seed: int = 0  # random init
-    caps: int = 1  # caps init: 1 (+x tip) or 2 (both tips)
-    n_domains: int = 6  # domains init: number of l_o domains
+    """The initial lipid composition c on the membrane (+1 = l_d, −1 = l_o)."""
+    init: str = key("caps", "uniform: c ≡ 2 a_ld − 1; random: each vertex +1 with probability a_ld, else −1; caps: "
+                    "l_d caps at the tips; domains: symmetric l_o domains (femvesicle/initial.py)",
+                    choices=("uniform", "random", "caps", "domains"))
+    a_ld: float = key(0.5, "l_d area fraction ∫ζ(1+c)/2 / ∫ζ (domains: a_lo = 1 − a_ld)", ge=0, le=1,
+                      doc_range="(0, 1) unless uniform")
+    seed: int = key(0, "random init: seed (rank-independent)", ge=0)
+    caps: int = key(1, "caps init: one cap at +x (1), or caps at both tips (2)", choices=(1, 2))
+    n_domains: int = key(6, "domains init: number of symmetric l_o domains", ge=1, doc_range="6 or 12 in 3D")
 
 
 @dataclass(frozen=True)
 class PhysicsConfig:
-    Re: float = 3e-4
-    Ca: float = 36.0
-    Pe: float = 1000.0
-    Pe_Gamma: float = 10.0
-    Cn: float = 0.2
-    Cs: float = 27.0
-    kappa_B: float = 1.0
-    sigma_S: float = 1.0
-    M_s: float = 2000.0
-    xi: float = 1.0  # not given in the paper: docs/choices.md
-    gamma: float = 1.0
-    mu_ratio: float = 1.0  # mu_in / mu_out
-    flow: str = "none"  # none (u ≡ 0, no fluid solve), quiescent (fluid solved, walls at rest), shear
-    boundary: str = "box_shear"  # box_shear (shear on the whole box boundary) or walls_periodic (paper)
-    inextensibility: bool = True  # solve Step 4 for λ (false: λ ≡ 0, for comparison)
-    fix_membrane: bool = False
+    """Dimensionless parameters (docs/model.md); the defaults are its case V2."""
+    Re: float = key(3e-4, "Reynolds number", gt=0)
+    Ca: float = key(36.0, "bending capillary number μUL²/κ_lo", gt=0)
+    Pe: float = key(1000.0, "Péclet number of the membrane φ (Step 1)", gt=0)
+    Pe_Gamma: float = key(10.0, "Péclet number Pe_Γ of the composition c (Step 2)", gt=0)
+    Cn: float = key(0.2, "line tension / viscous (Cn_Γ)", ge=0)
+    Cs: float = key(27.0, "surface tension / viscous (Cs_Γ)", ge=0)
+    kappa_B: float = key(1.0, "bending rigidity ratio κ_B = κ_ld/κ_lo", gt=0)
+    sigma_S: float = key(1.0, "surface tension ratio σ_S = σ_ld/σ_lo", gt=0)
+    M_s: float = key(2000.0, "area penalty (M_s/2)(S − S₀)²/S₀", ge=0)
+    xi: float = key(1.0, "inextensibility regularization ξ; not given in the paper: docs/choices.md", gt=0)
+    gamma: float = key(1.0, "shear rate γ")
+    mu_ratio: float = key(1.0, "viscosity ratio μ_in/μ_out", gt=0)
+    flow: str = key("none", "none: u ≡ 0, no fluid solve; quiescent: Steps 1–4, walls at rest; shear: Steps 1–4, "
+                    "walls at ±γH", choices=("none", "quiescent", "shear"))
+    boundary: str = key("box_shear", "box_shear: the shear velocity on the whole box boundary; walls_periodic: the "
+                        "paper's walls at y = ±H / z = ±H, periodic elsewhere (docs/fluid.md; docs/coupled.md for "
+                        "what is periodic so far)", choices=("box_shear", "walls_periodic"))
+    inextensibility: bool = key(True, "solve Step 4 for λ (false: λ ≡ 0, for comparison)")
+    fix_membrane: bool = key(False, "hold φ fixed and u ≡ 0 (section 3.1)")
 
 
 @dataclass(frozen=True)
 class InterfaceConfig:
-    eps_phi: float = 0.05
-    eps_c: float = 0.05
-    delta_zeta: float = 1e-6  # regularization of zeta where it multiplies unknowns
+    """Widths of the diffuse interfaces."""
+    eps_phi: float = key(0.05, "interface width ε_φ of the membrane φ", gt=0)
+    eps_c: float = key(0.05, "interface width ε_c of the l_o/l_d line in c", gt=0)
+    delta_zeta: float = key(1e-6, "the constant added to ζ where it multiplies the unknowns of the composition step",
+                            gt=0, lt=1)
 
 
 @dataclass(frozen=True)
 class TimeConfig:
-    dt: float = 1e-3
-    t_end: float = 0.0  # 0: set up and write diagnostics only
+    """Time stepping."""
+    dt: float = key(1e-3, "time step Δt", gt=0)
+    t_end: float = key(0.0, "end time; 0 sets up the vesicle and writes its diagnostics only", ge=0)
 
 
 @dataclass(frozen=True)
 class OutputConfig:
-    every: int = 10  # write fields and diagnostics every this many steps
-    xdmf: bool = True
+    """What the run folder gets, and how often."""
+    every: int = key(10, "write fields and diagnostics every this many steps", ge=1)
+    xdmf: bool = key(True, "write the fields to fields.xdmf (false: diagnostics only)")
 
 
 @dataclass(frozen=True)
 class SolverConfig:
-    membrane: str = "direct"  # direct (MUMPS) or iterative
-    composition: str = "direct"
-    pressure_update: str = "incremental"  # the paper's p += p~, or "rotational" (docs/fluid.md)
-    fluid: str = "iterative"  # tentative velocity: CG + BoomerAMG, or "direct" (MUMPS, reused)
-    lam_update: str = "accumulate"  # lam += increment (Uzawa), or "paper": lam = increment (docs/fluid.md)
+    """Linear solvers and variants of the split steps. PETSc options with the step's prefix (`-membrane_ksp_type
+    gmres`, `-composition_pc_type ...`) override the defaults, on the command line or in `PETSC_OPTIONS`."""
+    membrane: str = key("direct", "membrane step (φ, ω, g): direct (MUMPS LU every step) or iterative (GMRES "
+                        "preconditioned by a kept MUMPS LU, refactored when GMRES needs many iterations)",
+                        choices=("direct", "iterative"))
+    composition: str = key("direct", "composition step (c, ω_c): direct (MUMPS LU every step) or iterative (GMRES "
+                           "preconditioned by the MUMPS LU of an earlier step)", choices=("direct", "iterative"))
+    pressure_update: str = key("incremental", "incremental: the paper's p += p̃; rotational: docs/fluid.md (the shear "
+                               "configurations use it, docs/coupled.md)", choices=("incremental", "rotational"))
+    fluid: str = key("iterative", "tentative velocity. iterative: CG + one BoomerAMG V-cycle per velocity component, "
+                     "scales to 3D (docs/fluid.md); direct: one MUMPS factorization reused while the matrix is "
+                     "constant, the cheaper choice in 2D", choices=("iterative", "direct"))
+    lam_update: str = key("accumulate", "accumulate: λⁿ⁺¹ = λⁿ + δλ, an Uzawa iteration; paper: λⁿ⁺¹ = δλ "
+                          "(docs/coupled.md, \"Local inextensibility\")", choices=("accumulate", "paper"))
 
 
 @dataclass(frozen=True)
 class Config:
+    """A TOML file with the sections below; every key is optional (the default is used). `femvesicle config FILE`
+    prints the resolved configuration; the run folder's `config.toml` is that resolved file. Unknown sections or
+    keys, wrong types and out-of-range values stop the run with one message naming the key. Overrides: `--set
+    section.key=value` (value read as TOML; bare words as strings)."""
     mesh: MeshConfig = field(default_factory=MeshConfig)
     vesicle: VesicleConfig = field(default_factory=VesicleConfig)
     composition: CompositionConfig = field(default_factory=CompositionConfig)
@@ -143,65 +185,37 @@ class Config:
 
 SECTIONS = {f.name: f.default_factory for f in fields(Config)}  # type: ignore[misc]
 
-CHOICES = {
-    ("mesh", "refine"): ("band", "uniform"),
-    ("mesh", "remesher"): ("gmsh", "refine"),
-    ("mesh", "phi_transfer"): ("profile", "nodal"),
-    ("vesicle", "shape"): ("circle", "ellipse", "sphere", "ellipsoid"),
-    ("vesicle", "profile"): ("equilibrium", "paper"),
-    ("composition", "init"): ("uniform", "random", "caps", "domains"),
-    ("physics", "flow"): ("none", "quiescent", "shear"),
-    ("physics", "boundary"): ("box_shear", "walls_periodic"),
-    ("solver", "pressure_update"): ("incremental", "rotational"),
-    ("solver", "lam_update"): ("accumulate", "paper"),
-    ("solver", "fluid"): ("iterative", "direct"),
-    ("solver", "membrane"): ("direct", "iterative"),
-    ("solver", "composition"): ("direct", "iterative"),
-}
-
 
 # ---------------------------------------------------------------- parsing
 def _base_type(tp):
-    """(scalar type, is_tuple, optional) for an annotation string resolved by dataclasses."""
-    if isinstance(tp, str):
-        tp = eval(tp, {"tuple": tuple, "float": float, "int": int, "str": str, "bool": bool})
-    optional = False
-    args = get_args(tp)
-    if args and type(None) in args:
-        optional = True
-        tp = next(a for a in args if a is not type(None))
-    if get_origin(tp) is tuple:
-        return get_args(tp)[0], True, optional
-    return tp, False, optional
+    """(scalar types, is_tuple, optional) of a key's annotation, e.g. int, float | str, tuple[float, ...] | None."""
+    parts = get_args(tp) if get_origin(tp) in (Union, UnionType) else (tp,)
+    scalars = tuple(a for a in parts if a is not type(None))
+    if get_origin(scalars[0]) is tuple:
+        return get_args(scalars[0])[:1], True, len(scalars) < len(parts)
+    return scalars, False, len(scalars) < len(parts)
+
+
+_KINDS = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
 
 
 def _coerce(name: str, value: Any, tp) -> Any:
-    scalar, is_tuple, optional = _base_type(tp)
+    scalars, is_tuple, optional = _base_type(tp)
     if value is None:
         if optional:
             return None
         raise ConfigError(f"config: {name} must be set")
 
     def one(v, label):
-        if scalar is bool:
-            if not isinstance(v, bool):
-                raise ConfigError(f"config: {label} = {v!r} must be true or false")
-            return v
-        if scalar is int:
-            if isinstance(v, bool) or not isinstance(v, int):
-                raise ConfigError(f"config: {label} = {v!r} must be an integer")
-            return v
-        if scalar is float:
-            if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise ConfigError(f"config: {label} = {v!r} must be a number")
-            if not math.isfinite(v):
-                raise ConfigError(f"config: {label} = {v!r} must be finite")
-            return float(v)
-        if scalar is str:
-            if not isinstance(v, str):
-                raise ConfigError(f"config: {label} = {v!r} must be a string")
-            return v
-        raise TypeError(scalar)
+        number = isinstance(v, (int, float)) and not isinstance(v, bool)
+        for s in scalars:
+            if s is float and number:
+                if not math.isfinite(v):
+                    raise ConfigError(f"config: {label} = {v!r} must be finite")
+                return float(v)
+            if (s is int and number and isinstance(v, int)) or (s in (bool, str) and isinstance(v, s)):
+                return v
+        raise ConfigError(f"config: {label} = {v!r} must be {' or '.join(_KINDS[s] for s in scalars)}")
 
     if is_tuple:
         if not isinstance(value, (list, tuple)):
@@ -223,12 +237,13 @@ def from_dict(d: dict[str, Any]) -> Config:
         cls = SECTIONS[sec]
         known = {f.name: f for f in fields(cls)}
         sec_kwargs = {}
-        for key, v in value.items():
-            if key not in known:
-                raise ConfigError(f"config: unknown key {sec}.{key}; known keys in [{sec}]: {', '.join(known)}")
-            sec_kwargs[key] = _coerce(f"{sec}.{key}", v, known[key].type)
+        for name, v in value.items():
+            if name not in known:
+                raise ConfigError(f"config: unknown key {sec}.{name}; known keys in [{sec}]: {', '.join(known)}")
+            sec_kwargs[name] = _coerce(f"{sec}.{name}", v, known[name].type)
         kwargs[sec] = cls(**sec_kwargs)
     cfg = Config(**kwargs)
+    _check_keys(cfg)  # the given values, before defaults are derived from them
     cfg = _resolve(cfg)
     validate(cfg)
     return cfg
@@ -236,10 +251,7 @@ def from_dict(d: dict[str, Any]) -> Config:
 
 def _resolve(cfg: Config) -> Config:
     """Fill the dimension-dependent defaults so the written config is explicit."""
-    dim = cfg.mesh.dim
-    if dim not in (2, 3):
-        raise ConfigError(f"config: mesh.dim = {dim} must be 2 or 3")
-    m, v = cfg.mesh, cfg.vesicle
+    m, v, dim = cfg.mesh, cfg.vesicle, cfg.mesh.dim
     if m.half_lengths is None:
         m = dataclasses.replace(m, half_lengths=(2.0,) * dim)
     if m.band_width is None:
@@ -258,36 +270,53 @@ def _check(ok: bool, msg: str) -> None:
         raise ConfigError("config: " + msg)
 
 
+_BOUNDS = {"gt": (operator.gt, ">", ">"), "ge": (operator.ge, ">=", "≥"),
+           "lt": (operator.lt, "<", "<"), "le": (operator.le, "<=", "≤")}
+
+
+def _range_text(m, docs: bool = False) -> str | None:
+    """A key's bounds as text: '> 0', 'in [0, 1]' (docs: '≥ 0', '[0, 1]'); None without bounds."""
+    b = [k for k in _BOUNDS if m[k] is not None]
+    if len(b) == 2:
+        lo, hi = b
+        s = f"{'(' if lo == 'gt' else '['}{m[lo]:g}, {m[hi]:g}{')' if hi == 'lt' else ']'}"
+        return s if docs else "in " + s
+    return f"{_BOUNDS[b[0]][2 if docs else 1]} {m[b[0]]:g}" if b else None
+
+
+def _check_key(label: str, m, v):
+    """Check one value (each entry of a tuple) against its key's choices and bounds; None is unset."""
+    if isinstance(v, tuple):
+        return [_check_key(f"{label}[{k}]", m, x) for k, x in enumerate(v)]
+    ch = m["choices"]
+    if ch and v is not None and isinstance(v, str) == isinstance(ch[0], str):
+        allowed = "one of " + ", ".join(ch) if isinstance(v, str) else " or ".join(map(str, ch))
+        _check(v in ch, f"{label} = {v!r} must be {allowed}")
+    if v is not None and not isinstance(v, (str, bool)) and _range_text(m):
+        _check(all(m[k] is None or op(v, m[k]) for k, (op, _, _) in _BOUNDS.items()),
+               f"{label} = {v!r} must be {_range_text(m)}")
+
+
+def _check_keys(cfg: Config) -> None:
+    for s in fields(cfg):
+        for f in fields(sec := getattr(cfg, s.name)):
+            _check_key(f"{s.name}.{f.name}", f.metadata, getattr(sec, f.name))
+
+
 def validate(cfg: Config) -> None:
-    """Raise ConfigError on the first out-of-range value (naming key and allowed range)."""
-    for (sec, key), allowed in CHOICES.items():
-        val = getattr(getattr(cfg, sec), key)
-        _check(val in allowed, f"{sec}.{key} = {val!r} must be one of {', '.join(allowed)}")
-    m, v, c, p, i, t, o = (cfg.mesh, cfg.vesicle, cfg.composition, cfg.physics,
-                           cfg.interface, cfg.time, cfg.output)
+    """Raise ConfigError on the first bad value (naming key and range): per key, then between keys."""
+    _check_keys(cfg)
+    m, v, c, i = cfg.mesh, cfg.vesicle, cfg.composition, cfg.interface
     dim = m.dim
-    _check(i.eps_phi > 0, f"interface.eps_phi = {i.eps_phi} must be > 0")
-    _check(i.eps_c > 0, f"interface.eps_c = {i.eps_c} must be > 0")
-    _check(0 < i.delta_zeta < 1, f"interface.delta_zeta = {i.delta_zeta} must be in (0, 1)")
     _check(len(m.half_lengths) == dim, f"mesh.half_lengths has {len(m.half_lengths)} entries; mesh.dim = {dim} needs {dim}")
-    for k, L in enumerate(m.half_lengths):
-        _check(L > 0, f"mesh.half_lengths[{k}] = {L} must be > 0")
-    _check(m.h_membrane > 0, f"mesh.h_membrane = {m.h_membrane} must be > 0")
     _check(m.h_bulk >= m.h_membrane, f"mesh.h_bulk = {m.h_bulk} must be >= mesh.h_membrane = {m.h_membrane}")
-    _check(m.band_width > 0, f"mesh.band_width = {m.band_width} must be > 0")
-    _check(m.remesh_every >= 0, f"mesh.remesh_every = {m.remesh_every} must be >= 0")
-    _check(m.degree in (1, 2), f"mesh.degree = {m.degree} must be 1 or 2")
     _check(m.h_membrane <= 2 * i.eps_phi,
            f"mesh.h_membrane = {m.h_membrane} must be <= 2 * interface.eps_phi = {2 * i.eps_phi} to resolve the membrane")
 
     want = {"circle": 2, "ellipse": 2, "sphere": 3, "ellipsoid": 3}[v.shape]
     _check(want == dim, f"vesicle.shape = {v.shape!r} needs mesh.dim = {want}, got {dim}")
-    _check(v.radius > 0, f"vesicle.radius = {v.radius} must be > 0")
     _check(len(v.axes) == dim, f"vesicle.axes has {len(v.axes)} entries; mesh.dim = {dim} needs {dim}")
-    for k, a in enumerate(v.axes):
-        _check(a > 0, f"vesicle.axes[{k}] = {a} must be > 0")
     _check(len(v.center) == dim, f"vesicle.center has {len(v.center)} entries; mesh.dim = {dim} needs {dim}")
-    _check(-90.0 <= v.angle_deg <= 90.0, f"vesicle.angle_deg = {v.angle_deg} must be in [-90, 90]")
     ext = vesicle_extent(cfg)
     margin = max(m.band_width, 4 * i.eps_phi)
     for k in range(dim):
@@ -297,25 +326,10 @@ def validate(cfg: Config) -> None:
                f"does not fit the box: needs [{lo:.3g}, {hi:.3g}] inside "
                f"[-{m.half_lengths[k]}, {m.half_lengths[k]}] (mesh.half_lengths[{k}])")
 
-    _check(0.0 <= c.a_ld <= 1.0, f"composition.a_ld = {c.a_ld} must be in [0, 1]")
     if c.init in ("random", "caps", "domains"):
         _check(0.0 < c.a_ld < 1.0, f"composition.a_ld = {c.a_ld} must be in (0, 1) for init = {c.init!r}")
-    _check(c.seed >= 0, f"composition.seed = {c.seed} must be >= 0")
-    _check(c.caps in (1, 2), f"composition.caps = {c.caps} must be 1 or 2")
-    _check(c.n_domains >= 1, f"composition.n_domains = {c.n_domains} must be >= 1")
     if c.init == "domains" and dim == 3:
         _check(c.n_domains in (6, 12), f"composition.n_domains = {c.n_domains} must be 6 or 12 in 3D (octahedron, icosahedron)")
-
-    for key in ("Re", "Ca", "Pe", "Pe_Gamma", "kappa_B", "sigma_S", "xi", "mu_ratio"):
-        val = getattr(p, key)
-        _check(val > 0, f"physics.{key} = {val} must be > 0")
-    for key in ("Cn", "Cs", "M_s"):
-        val = getattr(p, key)
-        _check(val >= 0, f"physics.{key} = {val} must be >= 0")
-
-    _check(t.dt > 0, f"time.dt = {t.dt} must be > 0")
-    _check(t.t_end >= 0, f"time.t_end = {t.t_end} must be >= 0")
-    _check(o.every >= 1, f"output.every = {o.every} must be >= 1")
 
 
 def vesicle_extent(cfg: Config) -> tuple[float, ...]:
@@ -369,22 +383,75 @@ def load(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] 
     return from_dict(d)
 
 
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} to TOML")
+
+
 def dumps_toml(d: dict[str, dict[str, Any]]) -> str:
     """Write the nested section dict as TOML (scalars and flat lists only)."""
-    def val(v):
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, (int, float)):
-            return repr(v)
-        if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-        if isinstance(v, (list, tuple)):
-            return "[" + ", ".join(val(x) for x in v) + "]"
-        raise TypeError(f"cannot write {v!r} to TOML")
-
     out = []
     for sec, kv in d.items():
         out.append(f"[{sec}]")
-        out += [f"{k} = {val(v)}" for k, v in kv.items() if v is not None]
+        out += [f"{k} = {_toml_value(v)}" for k, v in kv.items() if v is not None]
         out.append("")
     return "\n".join(out)
+
+
+# ---------------------------------------------------------------- description
+def choices(section: str, name: str) -> tuple:
+    """The allowed values of a key, e.g. ``choices("physics", "boundary")``."""
+    return next(f.metadata["choices"] for f in fields(SECTIONS[section]) if f.name == name)
+
+
+class KeyInfo(NamedTuple):
+    key: str
+    type: str  # "float", "int", "bool", "str", "list[float]", "float | str", ...
+    default: Any  # None: derived from other keys when the config is loaded (doc_default says how)
+    allowed: str  # choices, bounds and constraints involving other keys, as text
+    help: str
+    doc_default: str  # the default as the docs show it
+
+
+def describe_keys() -> dict[str, list[KeyInfo]]:
+    """Per section, every key with its type, default, allowed values and help (from the declarations)."""
+    out = {}
+    for sec, cls in SECTIONS.items():
+        out[sec] = []
+        for f in fields(cls):
+            m, (scalars, is_tuple, _) = f.metadata, _base_type(f.type)
+            t = " | ".join(s.__name__ for s in scalars)
+            allowed = ["true, false" if bool in scalars else None, ", ".join(map(str, m["choices"] or ())),
+                       _range_text(m, docs=True), m["doc_range"]]
+            default = getattr(cls(), f.name)
+            out[sec].append(KeyInfo(f.name, f"list[{t}]" if is_tuple else t, default,
+                                    "; ".join(a for a in allowed if a) or " or ".join(_KINDS[s] for s in scalars),
+                                    m["help"], m["default_doc"] or _toml_value(default)))
+    return out
+
+
+def docs_markdown() -> str:
+    """docs/configuration.md: the intro (Config's docstring), then per section its docstring and key table."""
+    out = ["# Configuration", "", " ".join(Config.__doc__.split()), "", "This page is generated from the key "
+           "declarations in `femvesicle/config.py`: edit those, then run `python -m femvesicle.config --docs > "
+           "docs/configuration.md`.", ""]
+    for sec, keys in describe_keys().items():
+        out += [f"## [{sec}]", "", " ".join(SECTIONS[sec].__doc__.split()), "",
+                "| key | default | allowed | meaning |", "|---|---|---|---|"]
+        out += ["| " + " | ".join(s.replace("|", "\\|") for s in (k.key, k.doc_default, k.allowed, k.help)) + " |"
+                for k in keys]
+        out.append("")
+    return "\n".join(out)
+
+
+if __name__ == "__main__":
+    if sys.argv[1:] != ["--docs"]:
+        sys.exit("usage: python -m femvesicle.config --docs > docs/configuration.md")
+    print(docs_markdown(), end="")

@@ -130,16 +130,17 @@ class Diagnostics:
         H = (1 + phi) / 2
         z = E.zeta(phi, i.eps_phi)
         dx = ufl.dx(domain=state.mesh)
+        e = E.terms(phi, omega, c, u, p, i.eps_phi, i.eps_c)
         forms = {
             "volume": H * dx,
-            "area": z * dx,
+            "area": e["S"] * dx,
             "ld": z * (1 + c) / 2 * dx,
             "perimeter": E.perimeter_density(phi, c, i.eps_phi, i.eps_c) * dx,
-            "E_bend": E.bending_energy(omega, c, p, i.eps_phi) * dx,
-            "E_bend_sharp": E.bending_energy_sharp(omega, c, p, i.eps_phi) * dx,
-            "E_surf": E.surface_energy(phi, c, p, i.eps_phi) * dx,
-            "E_line": E.line_energy(phi, c, p, i.eps_phi, i.eps_c) * dx,
-            "E_kin": p.Re * E.kinetic_energy(u) * dx,
+            "E_bend": e["bending"] * dx,
+            "E_bend_sharp": e["bending_sharp"] * dx,
+            "E_surf": e["surface"] * dx,
+            "E_line": e["line"] * dx,
+            "E_kin": e["kinetic"] * dx,
             "div_s2": z * surface_divergence(u, phi) ** 2 * dx,
         }
         for a in range(self.dim):

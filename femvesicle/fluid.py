@@ -3,8 +3,9 @@
 The weak forms are in :mod:`femvesicle.forms.fluid` and
 :mod:`femvesicle.forms.inextensibility`; the boundary conditions in
 :mod:`femvesicle.boundary`. As in OasisX, each sub-step is a method with its own
-KSP and options prefix, forms are compiled and constant matrices assembled once
-in the constructor:
+solvers.LinearSystem (``velocity``, ``pressure``, ``update``, ``InextensibilityStep.system``)
+and options prefix (``-<prefix>ksp_type`` ... override the defaults); forms are
+compiled and constant matrices assembled once in the constructor:
 
 =====================  ====================  =========================================  =========
 sub-step               prefix                default                                    matrix
@@ -17,15 +18,12 @@ velocity update uⁿ⁺¹   ``update_``           CG + Jacobi, product with one 
 multiplier λⁿ⁺¹        ``inextensibility_``  CG + BoomerAMG, constant null space        every step (φ changes)
 =====================  ====================  =========================================  =========
 
-Any ``-<prefix>ksp_type``/``-<prefix>pc_type``... on the command line or in
-PETSC_OPTIONS overrides these (solvers.make_ksp). Every solve checks the converged
-reason and NaN (solvers.solve, SolverError) into a work vector first: the State is
-written only by a sub-step that succeeded.
+The State is written only by a sub-step that succeeded. The boundary
+(physics.boundary) and the pressure update (solver.pressure_update) come from the
+config. A coupled step (membrane → composition → fluid → inextensibility)::
 
-A coupled step (membrane → composition → fluid → inextensibility)::
-
-    fluid = FluidStep(state, cfg, boundary="walls_periodic")
-    inext = InextensibilityStep(state, cfg, boundary=fluid.boundary)
+    fluid = FluidStep(state, cfg)
+    inext = InextensibilityStep(state, cfg, boundary=fluid.boundary)   # share the MPCs
     ...
     fluid.advance(dt)   # reads φ, g, c, ω_c (n+1), uⁿ, pⁿ, λⁿ; writes state.u, state.p
     inext.advance()     # reads φⁿ⁺¹, uⁿ⁺¹; writes state.lam
@@ -33,7 +31,7 @@ A coupled step (membrane → composition → fluid → inextensibility)::
 from __future__ import annotations
 
 import logging
-import math
+import time
 
 import ufl
 from dolfinx import fem
@@ -45,7 +43,7 @@ from femvesicle.boundary import FluidBoundary, fluid_boundary
 from femvesicle.forms import fluid as forms
 from femvesicle.forms.energy import mu
 from femvesicle.forms.inextensibility import inextensibility
-from femvesicle.solvers import DIRECT, PCLag, SolverError, componentwise, make_ksp, solve
+from femvesicle.solvers import DIRECT, LinearSystem, Record, componentwise
 
 log = logging.getLogger("femvesicle")
 
@@ -90,9 +88,6 @@ def velocity_iterative(dim: int) -> dict:
     return d
 
 
-PRESSURE_UPDATES = ("incremental", "rotational")
-
-
 def default_gamma(cfg) -> float:
     """The wall shear rate: physics.gamma with physics.flow = "shear", else 0 (walls at rest)."""
     return cfg.physics.gamma if cfg.physics.flow == "shear" else 0.0
@@ -104,10 +99,16 @@ def pressure_space(state):
     return state.V if Vp is None else Vp
 
 
-def _boundary(state, boundary, gamma) -> FluidBoundary:
-    if isinstance(boundary, FluidBoundary):
+def _boundary(state, cfg, boundary, gamma) -> FluidBoundary:
+    """The FluidBoundary to share, or the config's (physics.boundary) with shear rate gamma."""
+    if boundary is not None:
         return boundary
-    return fluid_boundary(boundary, pressure_space(state), state.Vu, state.facet_tags, gamma)
+    gamma = default_gamma(cfg) if gamma is None else gamma
+    return fluid_boundary(cfg.physics.boundary, pressure_space(state), state.Vu, state.facet_tags, gamma)
+
+
+def amg_defaults(dim: int) -> dict:
+    return dict(AMG, **(AMG_3D if dim == 3 else {}))
 
 
 class _ZeroMean:
@@ -151,20 +152,23 @@ class FluidStep:
     end of the previous ``advance`` (at construction: the State's φ), i.e. from the
     φ that λⁿ was computed with, as the paper writes it.
 
+    The boundary is the config's physics.boundary (walls moving with
+    ``default_gamma(cfg)``) and the pressure update its solver.pressure_update:
+    "incremental" (the paper's pⁿ⁺¹ = pⁿ + p̃) or "rotational" (pⁿ⁺¹ = pⁿ + p̃ −
+    (μ(φ)/Re) ∇·ũ, Timmermans/Guermond; ∇·ũ lumped-mass projected to P1). See
+    docs/fluid.md: with νΔt ≫ h² (the paper's Re = 3·10⁻⁴) the incremental form
+    relaxes pressure errors by only νk²Δt/(1 + νk²Δt) per step; the rotational form
+    removes them in one step (exactly for periodic constant-μ flow).
+
     Args:
         state: the State (its functions are captured: rebuild the step with the State).
-        cfg: Config (physics.Re, mu_ratio, flow, gamma; interface.eps_phi).
-        boundary: "box_shear" (default), "walls_periodic" or a FluidBoundary to share.
-        gamma: wall shear rate; default ``default_gamma(cfg)`` (0 for physics.flow = "none").
+        cfg: Config (physics.Re, mu_ratio, flow, gamma, boundary; interface.eps_phi;
+            solver.fluid, pressure_update).
+        boundary: a FluidBoundary to share (default: built from the config).
+        gamma: wall shear rate instead of ``default_gamma(cfg)`` (manufactured solutions).
         source: optional body force f (UFL vector) added unscaled to the momentum
             equation (manufactured solutions); update its Constants before each step.
         delta: δ of |∇φ|_δ in n and P.
-        pressure_update: "incremental" (default, the paper's pⁿ⁺¹ = pⁿ + p̃) or
-            "rotational" (pⁿ⁺¹ = pⁿ + p̃ − (μ(φ)/Re) ∇·ũ, Timmermans/Guermond; ∇·ũ
-            lumped-mass projected to P1). See docs/fluid.md: with νΔt ≫ h² (the
-            paper's Re = 3·10⁻⁴) the incremental form relaxes pressure errors by only
-            νk²Δt/(1 + νk²Δt) per step; the rotational form removes them in one step
-            (exactly for periodic constant-μ flow).
     """
 
     state: object  # the State
@@ -173,22 +177,17 @@ class FluidStep:
     u_tilde: fem.Function  # ũ, the tentative velocity (P2)
     p_tilde: fem.Function  # p̃, the pressure increment (P1)
     phi_P: fem.Function  # the φ that Pⁿ is built from (φⁿ)
-    iterations: dict  # KSP iterations of the last advance, by sub-step
-    assemblies: dict  # matrix assemblies so far, by sub-step ("velocity", "pressure", "update")
-    velocity_pc: PCLag  # builds of the ũ preconditioner: velocity_pc.setups
+    velocity: LinearSystem  # ũ (prefix velocity_); re-assembled when μ varies or Δt changes
+    pressure: LinearSystem  # p̃ (prefix pressure_), constant Laplacian
+    update: LinearSystem  # uⁿ⁺¹ (prefix update_), constant mass
 
-    def __init__(self, state, cfg, boundary="box_shear", gamma: float | None = None,
-                 source=None, delta: float = forms.DELTA_N, pressure_update: str = "incremental"):
-        if pressure_update not in PRESSURE_UPDATES:
-            raise ValueError(f"pressure_update = {pressure_update!r} must be one of "
-                             f"{', '.join(PRESSURE_UPDATES)}")
-        self.pressure_update = pressure_update
+    def __init__(self, state, cfg, boundary: FluidBoundary | None = None, gamma: float | None = None,
+                 source=None, delta: float = forms.DELTA_N):
+        self.pressure_update = cfg.solver.pressure_update
         self.state, self.cfg = state, cfg
-        gamma = default_gamma(cfg) if gamma is None else gamma
-        self.boundary = _boundary(state, boundary, gamma)
+        self.boundary = _boundary(state, cfg, boundary, gamma)
         mesh, V, Vu, Vp = state.mesh, state.V, state.Vu, pressure_space(state)
         bu, bp = self.boundary.velocity, self.boundary.constrained(Vp)
-        self._bp = bp
         bcs = self.boundary.bcs_u
 
         self.dt = fem.Constant(mesh, PETSc.ScalarType(cfg.time.dt))
@@ -203,49 +202,28 @@ class FluidStep:
                                             delta=delta, source=source)
         a_p, L_p = forms.pressure_correction(Vp, self.u_tilde, self.dt)
         a_m, L_m = forms.velocity_update(Vu, self.u_tilde, self.p_tilde, self.dt)
-        self._a_u, self._L_u = fem.form(a_u), fem.form(L_u)
-        self._a_p, self._L_p = fem.form(a_p), fem.form(L_p)
-        self._a_m, self._L_m = fem.form(a_m), fem.form(L_m)
         #: μ(φ) varies only with a viscosity contrast: otherwise the ũ matrix changes only with Δt
         self._mu_varies = cfg.physics.mu_ratio != 1.0
-
-        # constant matrices: the pressure Laplacian and the P2 mass with the wall rows
-        self._A_u = bu.matrix(self._a_u, bcs)
-        self._A_p = bp.matrix(self._a_p)
-        self._M = bu.matrix(self._a_m, bcs)
-        self.assemblies = {"velocity": 1, "pressure": 1, "update": 1}
-        self._M_op = componentwise(self._M, state.dim)  # M's product at 1/dim² of the reads
-        self._nullspace = bp.constants()
-        self._A_p.setNullSpace(self._nullspace)
-        self._A_p.setTransposeNullSpace(self._nullspace)
-        self._mean_p = _ZeroMean(bp, state.p)
-        self._ptilde_mean = _ZeroMean(bp, self.p_tilde)
-
-        self._b_u, self._x_u = bu.new_vector(), bu.new_vector()
-        self._b_p, self._x_p = bp.new_vector(), bp.new_vector()
-        self._b_m, self._x_m = bu.new_vector(), bu.new_vector()
-        self._x_rot = bp.new_vector()
-        self._p_rot = fem.Function(Vp, name="p_rotational")
-        self._phi_on_p = state.phi if V is Vp else fem.Function(Vp, name="phi_P1")  # μ(φ) at p's nodes
-        comm = mesh.comm
-        amg = dict(AMG, **(AMG_3D if state.dim == 3 else {}))
+        amg = amg_defaults(state.dim)
         # "direct": one MUMPS factorization, reused while the matrix is constant
         # (μ_in = μ_out, fixed Δt) — in 2D ~5× cheaper per step than the iterative default.
         vel = DIRECT if cfg.solver.fluid == "direct" else velocity_iterative(state.dim)
-        self._ksp_u = make_ksp(comm, "velocity_", vel, self._A_u)
-        self._ksp_p = make_ksp(comm, "pressure_", amg, self._A_p)
-        self._ksp_m = make_ksp(comm, "update_", MASS, self._M_op, self._M)
-        if self._ksp_u.getType() == PETSc.KSP.Type.PREONLY:
-            self._ksp_u.setInitialGuessNonzero(False)  # PETSc refuses a guess with preonly
-        # owned slave dofs: zero in a guess (the MPC-reduced solution is 0 there, the
-        # back-substituted previous one is not)
-        self._slaves_u = bu.is_slave_owned().nonzero()[0]
         lag = PETSc.Options().getInt("velocity_pc_lag", PC_LAG)
-        self.velocity_pc = PCLag(self._ksp_u, lag)
-        self.iterations = {}
+        self.velocity = LinearSystem(fem.form(a_u), fem.form(L_u), bu, "velocity_", vel, bcs=bcs,
+                                     fields=[self.u_tilde], constant=True, guess="previous",
+                                     lag={"max_age": lag, "growth": 1.5})
+        self.pressure = LinearSystem(fem.form(a_p), fem.form(L_p), bp, "pressure_", amg,
+                                     fields=[self.p_tilde], constant=True, nullspace=True)
+        self.update = LinearSystem(fem.form(a_m), fem.form(L_m), bu, "update_", MASS, bcs=bcs,
+                                   fields=[state.u], constant=True,
+                                   operator=lambda M: componentwise(M, state.dim))  # 1/dim² of the reads
+        self._mean_p = _ZeroMean(bp, state.p)
+        self._ptilde_mean = _ZeroMean(bp, self.p_tilde)
+        self._x_rot = bp.new_vector()
+        self._p_rot = fem.Function(Vp, name="p_rotational")
+        self._phi_on_p = state.phi if V is Vp else fem.Function(Vp, name="phi_P1")  # μ(φ) at p's nodes
         self.compatibility = 0.0  # |Σb|/‖b‖ of the last pressure right-hand side (≈ 0)
-        self._div = fem.form(ufl.div(state.u) ** 2 * ufl.dx(domain=mesh))
-        if comm.rank == 0:
+        if mesh.comm.rank == 0:
             log.info("fluid: %s", self.boundary.describe())
 
     # ------------------------------------------------------------ sub-steps
@@ -253,64 +231,30 @@ class FluidStep:
         self.dt.value = dt
         if self._mu_varies or self._dt_assembled != dt:
             # the only changes of the ũ matrix: untouched otherwise, so PETSc keeps its PC
-            self.boundary.velocity.matrix(self._a_u, self.boundary.bcs_u, A=self._A_u)
-            self.assemblies["velocity"] += 1
+            self.velocity.assemble_matrix()
             if self._dt_assembled != dt:
-                self.velocity_pc.force()  # Δt rescales the mass part: not a small change
+                self.velocity.lag.force()  # Δt rescales the mass part: not a small change
             self._dt_assembled = dt
-
-    def _as_guess(self, x) -> None:
-        """x (a back-substituted solution) as an initial guess of the reduced system."""
-        if len(self._slaves_u):
-            with x.localForm() as loc:
-                loc.array[self._slaves_u] = 0.0
-
-    @staticmethod
-    def _zero(x) -> None:
-        with x.localForm() as loc:
-            loc.set(0.0)
-
-    def _solve_velocity(self) -> int:
-        """solvers.solve for ũ; a solve that fails with a lagged preconditioner is repeated
-        once with a fresh one. A failed solve zeroes x_u: it is the next guess."""
-        lag = self.velocity_pc
-        for retry in (False, True):
-            lag.prepare()
-            try:
-                its = solve(self._ksp_u, self._b_u, self._x_u, "tentative velocity")
-                break
-            except SolverError:
-                self._zero(self._x_u)
-                if retry or not lag.reused:
-                    raise
-                log.info("tentative velocity: failed with a lagged preconditioner, rebuilding it")
-                lag.force()
-        lag.record(its)
-        return its
 
     def tentative_velocity(self, dt: float) -> fem.Function:
         """ũ from the momentum equation with pⁿ, Fⁿ and λⁿ explicit; returns ``u_tilde``."""
         self._set_dt(dt)
-        bu = self.boundary.velocity
-        bu.rhs(self._L_u, self._b_u, self._a_u, self.boundary.bcs_u)
-        self._as_guess(self._x_u)  # the previous ũ
-        self.iterations["velocity"] = self._solve_velocity()
-        bu.finish(self._x_u)
-        bu.copy(self._x_u, self.u_tilde)
+        self.velocity.assemble_rhs()
+        self.velocity.solve("tentative velocity")
+        self.velocity.store()
         return self.u_tilde
 
     def pressure_correction(self, dt: float) -> fem.Function:
         """p̃ from Δp̃ = ∇·ũ/Δt, ∂p̃/∂n = 0 (constant removed, zero mean); returns ``p_tilde``."""
         self.dt.value = dt
-        bp = self._bp
-        bp.rhs(self._L_p, self._b_p)
+        sys = self.pressure
+        sys.assemble_rhs()
         if self.pressure_update == "rotational":
             self._rotational_term(dt)
-        self.compatibility = self._ptilde_mean.make_compatible(self._b_p)
-        self._nullspace.remove(self._b_p)
-        self.iterations["pressure"] = solve(self._ksp_p, self._b_p, self._x_p, "pressure correction")
-        bp.finish(self._x_p)
-        bp.copy(self._x_p, self.p_tilde)
+        self.compatibility = self._ptilde_mean.make_compatible(sys.b)
+        sys.nullspace.remove(sys.b)
+        sys.solve("pressure correction")
+        sys.store()
         self._ptilde_mean.shift()
         return self.p_tilde
 
@@ -318,9 +262,9 @@ class FluidStep:
         """−(μ(φ)/Re) χ into ``_p_rot``, χ = ∇·ũ lumped-mass projected to P1: with b_p the
         assembled −(1/Δt)∫(∇·ũ)q_i and m_i = ∫q_i, χ_i = −Δt b_i/m_i (MPC layout, so
         periodic copies are summed; slaves back-substituted)."""
-        bp = self._bp
+        bp = self.pressure.space
         x = self._x_rot
-        x.pointwiseDivide(self._b_p, self._ptilde_mean.ones)
+        x.pointwiseDivide(self.pressure.b, self._ptilde_mean.ones)
         x.scale(-dt)
         bp.finish(x)
         bp.copy(x, self._p_rot)
@@ -340,11 +284,9 @@ class FluidStep:
     def _update_u(self, dt: float) -> None:
         """state.u = ũ − Δt∇p̃ (L² projection onto P2, wall values imposed)."""
         self.dt.value = dt
-        bu = self.boundary.velocity
-        bu.rhs(self._L_m, self._b_m, self._a_m, self.boundary.bcs_u)
-        self.iterations["update"] = solve(self._ksp_m, self._b_m, self._x_m, "velocity update")
-        bu.finish(self._x_m)
-        bu.copy(self._x_m, self.state.u)
+        self.update.assemble_rhs()
+        self.update.solve("velocity update")
+        self.update.store()
 
     def project(self) -> dict:
         """Make state.u as divergence free as a projection step leaves it (after a re-mesh,
@@ -364,30 +306,24 @@ class FluidStep:
         self._update_u(dt)
         return {"before": before, "after": divergence_norms(self.state.u)}
 
-    def advance(self, dt: float) -> dict:
-        """One projection step n → n+1 (the three sub-steps); returns KSP iterations by sub-step."""
+    def advance(self, dt: float) -> Record:
+        """One projection step n → n+1 (the three sub-steps); the Record sums them
+        (each sub-step's is in ``<system>.last``)."""
+        t0 = time.perf_counter()
         self.tentative_velocity(dt)
         self.pressure_correction(dt)
         self.velocity_update(dt)
         self.phi_P.x.array[:] = self.state.phi.x.array  # Pⁿ of the next step
-        return dict(self.iterations)
-
-    # ------------------------------------------------------------ diagnostics
-    def divergence_norm(self) -> float:
-        """‖∇·u‖_L² of state.u."""
-        comm = self.state.comm
-        return math.sqrt(comm.allreduce(fem.assemble_scalar(self._div), op=MPI.SUM))
+        rec = self.velocity.last + self.pressure.last + self.update.last
+        rec.seconds = time.perf_counter() - t0
+        return rec
 
     def describe(self) -> str:
         return self.boundary.describe()
 
     def destroy(self) -> None:
-        ops = (self._M_op,) if self._M_op is not self._M else ()
-        for obj in (self._ksp_u, self._ksp_p, self._ksp_m, self._A_u, self._A_p, self._M, *ops,
-                    self._b_u, self._x_u, self._b_p, self._x_p, self._b_m, self._x_m, self._x_rot):
+        for obj in (self.velocity, self.pressure, self.update, self._x_rot, self._mean_p, self._ptilde_mean):
             obj.destroy()
-        self._mean_p.destroy()
-        self._ptilde_mean.destroy()
 
 
 class InextensibilityStep:
@@ -406,55 +342,41 @@ class InextensibilityStep:
     ``inextensibility_`` (CG + BoomerAMG).
 
     Args:
-        state, cfg: as FluidStep (physics.xi, interface.eps_phi).
-        boundary: "box_shear" (default: no constraint on λ), "walls_periodic" or the
-            FluidStep's ``boundary`` (share it: λ must be periodic with the fluid).
+        state, cfg: as FluidStep (physics.xi, boundary; interface.eps_phi).
+        boundary: the FluidStep's ``boundary`` to share (λ must be periodic with the
+            fluid); default: built from the config.
         delta: δ of |∇φ|_δ in P.
     """
 
-    def __init__(self, state, cfg, boundary="box_shear", delta: float = forms.DELTA_N):
+    def __init__(self, state, cfg, boundary: FluidBoundary | None = None, delta: float = forms.DELTA_N):
         self.state, self.cfg = state, cfg
-        self.boundary = _boundary(state, boundary, default_gamma(cfg))
-        bp = self._bp = self.boundary.constrained(state.V)  # λ's space (P1 or P2)
+        self.boundary = _boundary(state, cfg, boundary, None)
+        bp = self.boundary.constrained(state.V)  # λ's space (P1 or P2)
         a, L = inextensibility(state.V, state.phi, state.u, cfg.physics.xi,
                                cfg.interface.eps_phi, delta)
-        self._a, self._L = fem.form(a), fem.form(L)
-        self._A = bp.matrix(self._a)
-        self._nullspace = bp.constants()
-        self._A.setNullSpace(self._nullspace)
-        self._A.setTransposeNullSpace(self._nullspace)
-        self._b, self._x = bp.new_vector(), bp.new_vector()
-        self._mean = _ZeroMean(bp, state.lam)
         self.accumulate = cfg.solver.lam_update == "accumulate"
-        if self.accumulate:
-            self._increment = fem.Function(state.V)
-            self._inc_mean = _ZeroMean(bp, self._increment)
-        amg = dict(AMG, **(AMG_3D if state.dim == 3 else {}))
-        self._ksp = make_ksp(state.comm, "inextensibility_", amg, self._A)
-        self.iterations = 0
+        target = fem.Function(state.V) if self.accumulate else state.lam  # δλ, or λ itself
+        self.system = LinearSystem(fem.form(a), fem.form(L), bp, "inextensibility_", amg_defaults(state.dim),
+                                   fields=[target], nullspace=True)
+        self._target_mean = _ZeroMean(bp, target)
         self.source_mean = 0.0  # |Σb|/‖b‖ of the last source before its mean was removed
 
-    def advance(self, dt: float | None = None) -> int:
-        """Solve for λⁿ⁺¹ (dt unused: Step 4 has no time derivative); returns KSP iterations."""
-        bp = self._bp
-        bp.matrix(self._a, A=self._A)
-        bp.rhs(self._L, self._b)
-        self.source_mean = self._mean.make_compatible(self._b)
-        self._nullspace.remove(self._b)
-        self.iterations = solve(self._ksp, self._b, self._x, "inextensibility")
-        bp.finish(self._x)
+    def advance(self, dt: float | None = None) -> Record:
+        """Solve for λⁿ⁺¹ (dt unused: Step 4 has no time derivative)."""
+        t0 = time.perf_counter()
+        sys = self.system
+        sys.assemble_matrix()
+        sys.assemble_rhs()
+        self.source_mean = self._target_mean.make_compatible(sys.b)
+        sys.nullspace.remove(sys.b)
+        rec = sys.solve("inextensibility")
+        sys.store()
+        self._target_mean.shift()
         if self.accumulate:  # Uzawa: λ builds up until the stretching it answers is gone
-            bp.copy(self._x, self._increment)
-            self._inc_mean.shift()
-            self.state.lam.x.array[:] += self._increment.x.array
-        else:
-            bp.copy(self._x, self.state.lam)
-            self._mean.shift()
-        return self.iterations
+            self.state.lam.x.array[:] += sys.fields[0].x.array
+        rec.seconds = time.perf_counter() - t0
+        return rec
 
     def destroy(self) -> None:
-        for obj in (self._ksp, self._A, self._b, self._x):
-            obj.destroy()
-        self._mean.destroy()
-        if self.accumulate:
-            self._inc_mean.destroy()
+        self.system.destroy()
+        self._target_mean.destroy()

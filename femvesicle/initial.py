@@ -221,6 +221,11 @@ def set_u(state: State, cfg) -> None:
     state.u.x.scatter_forward()
 
 
+def set_reference_area(state: State, cfg) -> None:
+    """S₀ = ∫ζ_φ of the State's φ: the area the penalty M_s and the area constraint hold."""
+    state.S0 = integrate(state.comm, zeta(state.phi, cfg.interface.eps_phi) * ufl.dx)
+
+
 def initial_state(mesh, facet_tags, cfg) -> State:
     """State at t = 0 with fields of degree ``cfg.mesh.degree``: φ, ω (analytic
     profile, ``set_omega``), c, S₀ = ∫ζ_φ; velocity and the rest zero."""
@@ -229,9 +234,9 @@ def initial_state(mesh, facet_tags, cfg) -> State:
     set_omega(state, cfg)
     set_c(state, cfg)
     set_u(state, cfg)
-    state.S0 = integrate(state.comm, zeta(state.phi, cfg.interface.eps_phi) * ufl.dx)
+    set_reference_area(state, cfg)
     return state
 
 
-__all__ = ["initial_state", "set_phi", "set_omega", "set_c", "random_c", "phi_profile",
+__all__ = ["initial_state", "set_reference_area", "set_phi", "set_omega", "set_c", "random_c", "phi_profile",
            "symmetric_directions", "dof_input_indices"]

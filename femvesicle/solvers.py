@@ -1,7 +1,19 @@
-"""PETSc KSP set-up shared by the split steps: an options prefix per step, user
-options override the defaults, and a converged reason <= 0 is an error."""
+"""The building block of every step: one linear system with its forms, matrix,
+vectors, KSP and preconditioner policy (:class:`LinearSystem`), and what an
+``advance()`` returns (:class:`Record`).
+
+KSPs have an options prefix per system; user options override the defaults
+(``make_ksp``), and a converged reason <= 0 or a non-finite solution is an error
+(``solve``, :class:`SolverError`), never a warning.
+"""
 from __future__ import annotations
 
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from dolfinx import fem
 from mpi4py import MPI
 from petsc4py import PETSc
 
@@ -11,6 +23,20 @@ class SolverError(RuntimeError):
 
 
 REASONS = {v: k for k, v in vars(PETSc.KSP.ConvergedReason).items() if isinstance(v, int)}
+
+@dataclass
+class Record:
+    """What one ``advance()`` did: Krylov iterations, preconditioner builds
+    (factorizations or AMG set-ups) and wall seconds, summed over its solves."""
+
+    iterations: int = 0
+    factorizations: int = 0
+    seconds: float = 0.0
+
+    def __add__(self, other: "Record") -> "Record":
+        return Record(self.iterations + other.iterations, self.factorizations + other.factorizations,
+                      self.seconds + other.seconds)
+
 
 #: MUMPS LU; icntl_14 raises the workspace (three-field systems failed to factor
 #: without it, PLATFORM.md), icntl_24 detects null pivots.
@@ -23,8 +49,11 @@ DIRECT = {
 }
 
 
-def has_mumps() -> bool:
-    return PETSc.Sys.hasExternalPackage("mumps")
+def lagged_lu(rtol: float, atol: float) -> dict:
+    """GMRES preconditioned by a MUMPS LU of an earlier step's matrix: with a PCLag that
+    keeps the factorization while GMRES converges in few iterations, one LU serves
+    many steps of a slowly changing matrix."""
+    return dict(DIRECT, ksp_type="gmres", ksp_gmres_restart=60, ksp_max_it=60, ksp_rtol=rtol, ksp_atol=atol)
 
 
 #: (prefix, key) -> value string of every option make_ksp set as a default.
@@ -141,14 +170,15 @@ class PCLag:
     matrix, so the solution meets the same tolerance, only the iteration count can
     grow. The preconditioner is rebuilt (at the next solve) after ``max_age``
     re-assemblies, when the iterations exceed ``growth`` × those of the first solve
-    with the current one, on ``force()``, and for a KSP of type preonly (a stale
-    factorization would be the solution operator) always.
+    with the current one or ``max_its``, on ``force()``, and for a KSP of type
+    preonly (a stale factorization would be the solution operator) always.
 
     ``setups`` counts the preconditioner builds, as PETSc does them: a solve with a
     matrix whose state changed since the last build and reuse off."""
 
-    def __init__(self, ksp: PETSc.KSP, max_age: int, growth: float = 1.5):
-        self.ksp, self.growth = ksp, growth
+    def __init__(self, ksp: PETSc.KSP, max_age: int = 1, growth: float = float("inf"),
+                 max_its: int | None = None):
+        self.ksp, self.growth, self.max_its = ksp, growth, max_its
         self.max_age = 1 if ksp.getType() == PETSc.KSP.Type.PREONLY else max(1, max_age)
         self.setups = 0
         self._state = None  # matrix state at the last build
@@ -165,14 +195,15 @@ class PCLag:
     def prepare(self) -> None:
         """Call right before the solve: decide reuse, count a build."""
         state = self.ksp.getOperators()[1].stateGet()
-        if state == self._state:  # the matrix of the last build: PETSc keeps the PC anyway
+        if state == self._state:  # the matrix of the last build: PETSc keeps its PC anyway
             self.reused = False
             return
         if state != self._seen:
             self._age += 1  # re-assembled since the last solve
         self._seen = state
         stale = (self._base is not None and not self._force and self._age < self.max_age
-                 and self._last <= self.growth * self._base)
+                 and self._last <= self.growth * self._base
+                 and (self.max_its is None or self._last <= self.max_its))
         self.ksp.getPC().setReusePreconditioner(stale)
         self.reused = stale
         if not stale:
@@ -184,3 +215,202 @@ class PCLag:
         self._last = its
         if self._base is None:
             self._base = its
+
+
+def field_index_sets(W) -> list[PETSc.IS]:
+    """One IS per sub-space of the mixed space W: its owned dofs, global numbering."""
+    imap = W.dofmap.index_map
+    n_own, start = imap.size_local, imap.local_range[0]
+    out = []
+    for k in range(W.num_sub_spaces):
+        dofs = np.asarray(W.sub(k).collapse()[1], dtype=np.int64)
+        dofs = np.sort(dofs[dofs < n_own]) + start
+        out.append(PETSc.IS().createGeneral(dofs.astype(PETSc.IntType), comm=W.mesh.comm))
+    return out
+
+
+def sub_maps(W, fields) -> list[np.ndarray] | None:
+    """For the i-th sub-space of W, the W-dof index of every (owned and ghost, unrolled)
+    dof of ``fields[i]``'s space (scalar or blocked vector); None when W is the one
+    field's own space."""
+    if len(fields) == 1 and W.ufl_element() == fields[0].function_space.ufl_element():
+        return None
+    maps = []
+    for i, f in enumerate(fields):
+        V = f.function_space
+        bs = V.dofmap.index_map_bs
+        m = np.full((V.dofmap.index_map.size_local + V.dofmap.index_map.num_ghosts) * bs, -1, dtype=np.int64)
+        parts = [W.sub(i).sub(j) for j in range(bs)] if bs > 1 else [W.sub(i)]
+        for j, Wij in enumerate(parts):
+            m[V.dofmap.list.array * bs + j] = Wij.dofmap.list.array
+        assert (m >= 0).all(), "sub-space and field do not cover the same dofs"
+        maps.append(m)
+    return maps
+
+
+class LinearSystem:
+    """One linear system a(w, v) = L(v) of a step, the building block of every step.
+
+    It owns the compiled forms ``a``, ``L`` on the space of ``space`` (a
+    boundary.ConstrainedSpace: plain dolfinx or an MPC), the Mat ``A``, the vectors
+    ``b`` and ``x``, the work Function ``w`` the solution lands in, the KSP (options
+    prefix ``prefix``, ``defaults`` that user options override), the preconditioner
+    policy (``lag``: PCLag keywords; None = a fresh preconditioner whenever the
+    matrix changed), and the copy from and into ``fields``: the Functions (of the
+    State) that the unknown's components are, one per sub-space of a mixed space.
+    A solve writes ``fields`` only through ``store()`` after ``solve`` succeeded:
+    a failed or non-finite solve never reaches the State.
+
+    Args:
+        a, L: compiled forms (fem.form).
+        space: ConstrainedSpace of the unknown's space.
+        prefix, defaults: the KSP's options prefix and default options.
+        bcs: Dirichlet BCs (rows of A, lifting of b).
+        fields: Functions the solution is copied into (``store``) and, with
+            ``guess="fields"``, read from as the initial guess.
+        constant: assemble A once here (``assemble_matrix`` re-assembles on demand).
+        lag: PCLag keywords (max_age, growth, max_its), or None.
+        guess: None (zero guess), "previous" (the last solution) or "fields".
+        nullspace: True: the operator's null space is the constants (pure Neumann /
+            periodic); or a PETSc.NullSpace.
+        operator: a function A -> Mat to use as the KSP operator (solvers.componentwise).
+        splits: names of the sub-spaces of a mixed space: with ``-<prefix>pc_type
+            fieldsplit`` each sub-space is a split of that name (index sets per field).
+    """
+
+    def __init__(self, a, L, space, prefix: str, defaults: dict, *, bcs=(), fields=(),
+                 constant: bool = False, lag: dict | None = None, guess: str | None = None,
+                 nullspace=False, operator=None, splits: tuple[str, ...] = ()):
+        self.a, self.L, self.space, self.bcs = a, L, space, list(bcs)
+        self.w = fem.Function(space.V)
+        self.A, self.b, self.x = space.system(a, L, self.w)
+        self.fields = list(fields)
+        self._maps = sub_maps(space.V, self.fields) if self.fields else None
+        self.assemblies = 0
+        if constant:
+            self.assemble_matrix()
+        self.op = operator(self.A) if operator is not None else None
+        self.nullspace = space.constants() if nullspace is True else (nullspace or None)
+        if self.nullspace is not None:
+            self.A.setNullSpace(self.nullspace)
+            self.A.setTransposeNullSpace(self.nullspace)
+        self.ksp = make_ksp(space.V.mesh.comm, prefix, defaults, self.op if self.op is not None else self.A, self.A)
+        if splits and self.ksp.getPC().getType() == PETSc.PC.Type.FIELDSPLIT:
+            self.ksp.getPC().setFieldSplitIS(*zip(splits, field_index_sets(space.V)))
+        self.guess = guess
+        if self.ksp.getType() == PETSc.KSP.Type.PREONLY:
+            self.guess = None  # PETSc refuses a guess with preonly
+        self.ksp.setInitialGuessNonzero(self.guess is not None)
+        self.lag = PCLag(self.ksp, **(lag or {}))
+        self._slaves = space.is_slave_owned().nonzero()[0] if self.guess == "previous" else ()
+        self.total = Record()  # over the lifetime
+        self.last = Record()  # of the last solve
+
+    # ------------------------------------------------------------ assembly
+    def assemble_matrix(self) -> None:
+        self.space.matrix(self.a, self.bcs, A=self.A)
+        self.assemblies += 1
+
+    def assemble_rhs(self) -> PETSc.Vec:
+        return self.space.rhs(self.L, self.b, self.a, self.bcs)
+
+    # ------------------------------------------------------------ solve
+    def load_guess(self) -> None:
+        """The initial guess into x: the fields (``guess="fields"``) or the last
+        solution with the MPC slaves zeroed (the reduced solution is 0 there)."""
+        if self.guess == "fields":
+            self.gather()
+            if self.x is not self.w.vector:  # the guess lives in the MPC-layout vector
+                n = self.space.V.dofmap.index_map.size_local * self.space.V.dofmap.index_map_bs
+                with self.x.localForm() as loc:
+                    loc.array[:n] = self.w.x.array[:n]
+                self.x.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
+        elif self.guess == "previous" and len(self._slaves):
+            with self.x.localForm() as loc:
+                loc.array[self._slaves] = 0.0
+
+    def solve(self, what: str) -> Record:
+        """Solve A x = b (b assembled by the caller), retrying once with a fresh
+        preconditioner when a stale one failed; then x into ``w`` (ghosts, MPC
+        slaves) and a finiteness check on every rank. Returns this solve's Record.
+        Raises SolverError; ``fields`` are untouched either way."""
+        t0 = time.perf_counter()
+        builds = self.lag.setups
+        for retry in (False, True):
+            self.load_guess()
+            self.lag.prepare()
+            try:
+                its = solve(self.ksp, self.b, self.x, what)
+                break
+            except SolverError:
+                if self.guess == "previous":  # a failed Krylov solve leaves garbage in x
+                    with self.x.localForm() as loc:
+                        loc.set(0.0)
+                if retry or not self.lag.reused:
+                    raise
+                logging.getLogger("femvesicle").info("%s: failed with a lagged preconditioner, "
+                                                     "rebuilding it", what)
+                self.lag.force()
+        self.lag.record(its)
+        self.space.finish(self.x)
+        if self.x is not self.w.vector:
+            self.space.copy(self.x, self.w)
+        self.w.x.scatter_forward()
+        finite = bool(np.isfinite(self.w.x.array).all())
+        if not self.space.V.mesh.comm.allreduce(finite, op=MPI.LAND):
+            raise SolverError(f"{what}: non-finite solution; the state is left at the previous step")
+        self.last = Record(its, self.lag.setups - builds, time.perf_counter() - t0)
+        self.total = self.total + self.last
+        return self.last
+
+    def gather(self, w: fem.Function | None = None) -> None:
+        """``fields`` into w (default: the work Function ``self.w``)."""
+        w = self.w if w is None else w
+        if self._maps is None:
+            w.x.array[:] = self.fields[0].x.array
+        else:
+            for m, f in zip(self._maps, self.fields):
+                w.x.array[m] = f.x.array
+
+    def store(self, w: fem.Function | None = None) -> None:
+        """w (default: the solution ``self.w``) into ``fields`` (the State)."""
+        w = self.w if w is None else w
+        if self._maps is None:
+            self.fields[0].x.array[:] = w.x.array
+        else:
+            for m, f in zip(self._maps, self.fields):
+                f.x.array[:] = w.x.array[m]
+
+    def destroy(self) -> None:
+        objs = [self.ksp, self.A, self.b] + ([self.x] if self.x is not self.w.vector else [])
+        if self.op is not None and self.op is not self.A:
+            objs.append(self.op)
+        for obj in objs:
+            obj.destroy()
+
+
+class Projector(LinearSystem):
+    """L² projection onto a scalar space: ∫ out v = ∫ rhs(v), mass matrix assembled
+    once, CG + Jacobi (options prefix ``prefix``). ``space``: the ConstrainedSpace
+    (periodic or plain) of V. ``out`` is ``self.w``."""
+
+    def __init__(self, space, rhs, prefix: str, out: fem.Function | None = None):
+        import ufl
+
+        V = space.V
+        u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
+        dx = ufl.dx(domain=V.mesh)
+        super().__init__(fem.form(ufl.inner(u, v) * dx), fem.form(rhs(v) * dx), space, prefix,
+                         {"ksp_type": "cg", "pc_type": "jacobi", "ksp_rtol": 1e-12, "ksp_atol": 1e-14},
+                         constant=True, fields=[out] if out is not None else ())
+
+    @property
+    def out(self) -> fem.Function:
+        return self.w
+
+    def __call__(self, what: str = "L2 projection") -> fem.Function:
+        self.assemble_rhs()
+        self.solve(what)
+        if self.fields:
+            self.store()
+        return self.w

@@ -18,7 +18,6 @@ import numpy as np
 import ufl
 from dolfinx import fem
 from mpi4py import MPI
-from petsc4py import PETSc
 
 
 #: The scalar fields on ``State.V`` (P1 or P2, ``mesh.degree``); the pressure p is on ``State.Vp`` (P1).
@@ -99,22 +98,14 @@ def project(expr, V, out: fem.Function | None = None) -> fem.Function:
 
 def solve_mass(rhs, V, out: fem.Function | None = None, what: str = "L2 projection") -> fem.Function:
     """Solve ∫ out·v dx = ∫ rhs dx for out in V, rhs a UFL integrand linear in
-    ufl.TestFunction(V) (CG + Jacobi on the mass matrix, options prefix ``project_``)."""
-    from femvesicle.solvers import make_ksp, solve
+    ufl.TestFunction(V) (solvers.Projector: CG + Jacobi, options prefix ``project_``)."""
+    from femvesicle.boundary import ConstrainedSpace
+    from femvesicle.solvers import Projector
 
-    u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
-    dx = ufl.dx(domain=V.mesh)
-    A = fem.petsc.assemble_matrix(fem.form(ufl.inner(u, v) * dx))
-    A.assemble()
-    b = fem.petsc.assemble_vector(fem.form(rhs * dx))
-    b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
     out = out if out is not None else fem.Function(V)
-    ksp = make_ksp(V.mesh.comm, "project_", {"ksp_type": "cg", "pc_type": "jacobi",
-                                             "ksp_rtol": 1e-12, "ksp_atol": 1e-14})
-    ksp.setOperators(A)
+    proj = Projector(ConstrainedSpace(V), lambda v: rhs, "project_", out=out)
     try:
-        solve(ksp, b, out.vector, what)
+        proj(what)
     finally:
-        ksp.destroy(); A.destroy(); b.destroy()
-    out.x.scatter_forward()
+        proj.destroy()
     return out

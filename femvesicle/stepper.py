@@ -11,6 +11,7 @@ when the State is rebuilt on a new mesh.
 from __future__ import annotations
 
 from femvesicle.io import logger
+from femvesicle.solvers import Record
 
 
 def capillary_dt(cfg) -> float:
@@ -34,14 +35,16 @@ class Coupled:
     def __init__(self, state, cfg):
         from femvesicle.composition import CompositionStep
         from femvesicle.fluid import FluidStep, InextensibilityStep
-        from femvesicle.membrane import MembraneStep
+        from femvesicle.membrane import AreaFeedback, MembraneStep
 
         p = cfg.physics
+        self.state = state
         self.membrane = MembraneStep(state, cfg)
         self.composition = CompositionStep(state, cfg)
-        self.fluid = FluidStep(state, cfg, boundary=p.boundary, pressure_update=cfg.solver.pressure_update)
+        self.fluid = FluidStep(state, cfg)
         self.inextensibility = (InextensibilityStep(state, cfg, boundary=self.fluid.boundary)
                                 if p.inextensibility else None)
+        self.feedback = AreaFeedback(cfg)
         logger.info("inextensibility %s", f"on (xi = {p.xi:g})" if p.inextensibility else "off (lambda = 0)")
         dt_max = capillary_dt(cfg)
         if cfg.time.dt > dt_max:
@@ -49,12 +52,15 @@ class Coupled:
                            "(0.5 min(mu) h_membrane / (Cs max(sigma)), docs/coupled.md): "
                            "the energy may grow", cfg.time.dt, dt_max)
 
-    def advance(self, dt: float) -> None:
-        self.membrane.advance(dt)      # (φ, ω, g)ⁿ⁺¹, advected by uⁿ
-        self.composition.advance(dt)   # (c, ω_c)ⁿ⁺¹ with ζ(φⁿ⁺¹), ωⁿ⁺¹
-        self.fluid.advance(dt)         # uⁿ⁺¹, pⁿ⁺¹ with Fⁿ and ∇·(ζPλⁿ)
+    def advance(self, dt: float) -> Record:
+        S_old = self.membrane.area()
+        rec = self.membrane.advance(dt)       # (φ, ω, g)ⁿ⁺¹, advected by uⁿ
+        self.feedback.check(self.state, S_old, self.membrane.area(), dt)
+        rec += self.composition.advance(dt)   # (c, ω_c)ⁿ⁺¹ with ζ(φⁿ⁺¹), ωⁿ⁺¹
+        rec += self.fluid.advance(dt)         # uⁿ⁺¹, pⁿ⁺¹ with Fⁿ and ∇·(ζPλⁿ)
         if self.inextensibility is not None:
-            self.inextensibility.advance()  # λⁿ⁺¹ from P:∇uⁿ⁺¹
+            rec += self.inextensibility.advance()  # λⁿ⁺¹ from P:∇uⁿ⁺¹
+        return rec
 
 
 class NoFlow:
@@ -62,14 +68,18 @@ class NoFlow:
 
     def __init__(self, state, cfg):
         from femvesicle.composition import CompositionStep
-        from femvesicle.membrane import MembraneStep
+        from femvesicle.membrane import AreaFeedback, MembraneStep
 
+        self.state = state
         self.membrane = MembraneStep(state, cfg)
         self.composition = CompositionStep(state, cfg)
+        self.feedback = AreaFeedback(cfg)
 
-    def advance(self, dt: float) -> None:
-        self.membrane.advance(dt)      # (φ, ω, g)ⁿ⁺¹ from φⁿ, cⁿ, uⁿ
-        self.composition.advance(dt)   # (c, ω_c)ⁿ⁺¹ with ζ(φⁿ⁺¹), ωⁿ⁺¹
+    def advance(self, dt: float) -> Record:
+        S_old = self.membrane.area()
+        rec = self.membrane.advance(dt)       # (φ, ω, g)ⁿ⁺¹ from φⁿ, cⁿ, uⁿ
+        self.feedback.check(self.state, S_old, self.membrane.area(), dt)
+        return rec + self.composition.advance(dt)   # (c, ω_c)ⁿ⁺¹ with ζ(φⁿ⁺¹), ωⁿ⁺¹
 
 
 class FixedMembrane:
@@ -80,8 +90,8 @@ class FixedMembrane:
 
         self.composition = FixedMembraneComposition(state, cfg)
 
-    def advance(self, dt: float) -> None:
-        self.composition.advance(dt)
+    def advance(self, dt: float) -> Record:
+        return self.composition.advance(dt)
 
 
 def make(state, cfg, mode: str):

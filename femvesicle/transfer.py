@@ -43,6 +43,7 @@ from dolfinx import fem, geometry
 from mpi4py import MPI
 from petsc4py import PETSc
 
+from femvesicle.config import choices
 from femvesicle.forms.energy import zeta
 from femvesicle.state import State
 
@@ -341,29 +342,6 @@ DIVFREE_ITERATIVE = {
 }
 
 
-def _setup_ksp(comm, prefix, defaults, A, ises=None):
-    """KSP with options prefix ``prefix``, ``defaults`` where the user set nothing, and
-    fieldsplit index sets; set up *before* the defaults leave the options database
-    (MUMPS ICNTLs and fieldsplit sub-solver options are read at PCSetUp)."""
-    opts = PETSc.Options()
-    ours = [k for k in defaults if not opts.hasName(prefix + k)]
-    for k in ours:
-        opts.setValue(prefix + k, defaults[k])
-    try:
-        ksp = PETSc.KSP().create(comm)
-        ksp.setOptionsPrefix(prefix)
-        ksp.setOperators(A)
-        if ises:
-            ksp.getPC().setType("fieldsplit")
-            ksp.getPC().setFieldSplitIS(*ises)
-        ksp.setFromOptions()
-        ksp.setUp()
-    finally:
-        for k in ours:
-            opts.delValue(prefix + k)
-    return ksp
-
-
 def divergence_free_projection(u: fem.Function, boundary_dofs=None, solver: str | None = None) -> dict:
     """Replace u by its L² projection onto the discretely divergence-free Taylor–Hood
     fields with u's own boundary values (in place; collective).
@@ -377,7 +355,8 @@ def divergence_free_projection(u: fem.Function, boundary_dofs=None, solver: str 
     in 3D (MUMPS on 3D Taylor–Hood needs GBs).  Options prefix ``divfree_``.  Returns
     the divergence norms before and after, the solver and its iteration count.
     """
-    from femvesicle.solvers import solve
+    from femvesicle.boundary import ConstrainedSpace
+    from femvesicle.solvers import LinearSystem
 
     Vu = u.function_space
     mesh = Vu.mesh
@@ -400,42 +379,25 @@ def divergence_free_projection(u: fem.Function, boundary_dofs=None, solver: str 
         facets = dolfinx.mesh.exterior_facet_indices(mesh.topology)
         boundary_dofs = fem.locate_dofs_topological((W.sub(0), W0), tdim - 1, facets)
     bc = fem.dirichletbc(ubc, boundary_dofs, W.sub(0))
-    A = fem.petsc.assemble_matrix(a, bcs=[bc])
-    A.assemble()
-    b = fem.petsc.assemble_vector(L)
-    fem.petsc.apply_lifting(b, [a], bcs=[[bc]])
-    b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
-    fem.petsc.set_bc(b, [bc])
     # pressure constant: null space (also removed from the right-hand side)
     ns_vec = fem.Function(W)
-    Q, mapq = W.sub(1).collapse()
-    ns_vec.x.array[mapq] = 1.0
+    ns_vec.x.array[W.sub(1).collapse()[1]] = 1.0
     ns_vec.x.scatter_forward()
-    nv = ns_vec.vector.copy()
-    nv.normalize()
-    ns = PETSc.NullSpace().create(vectors=[nv], comm=mesh.comm)
-    A.setNullSpace(ns)
-    ns.remove(b)
+    ns_vec.vector.normalize()
+    ns = PETSc.NullSpace().create(vectors=[ns_vec.vector], comm=mesh.comm)
     solver = solver or ("direct" if mesh.topology.dim == 2 else "iterative")
-    ises = None
-    if solver != "direct":
-        off = W.dofmap.index_map.local_range[0]
-        n_own = W.dofmap.index_map.size_local
-        ises = []
-        for name, m in (("u", map0), ("p", mapq)):
-            m = np.asarray(m)
-            ises.append((name, PETSc.IS().createGeneral(np.sort(m[m < n_own] + off).astype(np.int32),
-                                                        comm=mesh.comm)))
-    ksp = _setup_ksp(mesh.comm, "divfree_", DIVFREE_DIRECT if solver == "direct" else DIVFREE_ITERATIVE,
-                     A, ises)
-    wh = fem.Function(W)
+    system = LinearSystem(a, L, ConstrainedSpace(W), "divfree_",
+                          DIVFREE_DIRECT if solver == "direct" else DIVFREE_ITERATIVE, bcs=[bc],
+                          constant=True, nullspace=ns, splits=("u", "p"))
     try:
-        its = solve(ksp, b, wh.vector, "divergence-free projection")
+        system.assemble_rhs()
+        ns.remove(system.b)
+        its = system.solve("divergence-free projection").iterations
+        w0 = fem.Function(W0)
+        w0.x.array[:] = system.w.x.array[map0]
     finally:
-        ksp.destroy(); A.destroy(); b.destroy(); nv.destroy(); ns.destroy()
-    wh.x.scatter_forward()
-    w0 = fem.Function(W0)
-    w0.x.array[:] = wh.x.array[map0]
+        system.destroy()
+        ns.destroy()
     u.interpolate(w0)
     u.x.scatter_forward()
     after = divergence_norms(u)
@@ -448,7 +410,7 @@ SCALARS = ("phi", "omega", "g", "c", "omega_c", "p", "lam")
 
 #: |φ| beyond which phi_transfer = "profile" interpolates φ itself (atanh is flat-topped)
 PROFILE_CLIP = 1.0 - 1e-6
-PHI_TRANSFERS = ("profile", "nodal")
+PHI_TRANSFERS = choices("mesh", "phi_transfer")
 
 
 def profile_split(phi_values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,13 +1,18 @@
 """Free energy of the multicomponent vesicle, term by term (MODEL.md "Free energy").
 
-    F = ∫ ½|u|² + (1/Ca) ∫ κ(c) ω²/(2ε_φ) + Cs ∫ σ(c) ζ_φ + Cn ∫ ζ_c ζ_φ
+    F = Re ∫ ½|u|² + (1/Ca) ∫ κ(c) ω²/(2ε_φ) + Cs ∫ σ(c) ζ_φ + Cn ∫ ζ_c ζ_φ
         + (M_s/2)(S − S₀)²/S₀
 
-Constitutive laws (κ(c), σ(c), μ(φ), mobilities) are defined here once; the
-split-step forms and the diagnostics both import them, so a change here is seen
-by the solver and by what is plotted.  Each energy function returns a UFL
-integrand (to be multiplied by ``dx``), except the area penalty, which is a
-function of the number S.
+Every constitutive law (f, κ(c), σ(c), μ(φ), m(s), the area penalty) is defined
+here once. Its derivatives are never written by hand: ``d(law, x)`` differentiates
+the law with UFL (``ufl.variable`` + ``ufl.diff``, as dolfinx's Cahn–Hilliard demo
+does), or with a complex step for plain numbers. The split steps and the
+diagnostics all read these definitions, so editing a law here (for example
+``kappa`` to a nonlinear bending law) changes the solver, its derivatives and what
+is plotted together, and nothing else needs editing.
+
+``terms(...)`` is the one dict of energy integrands that the diagnostics and the
+energy monitor evaluate.
 """
 from __future__ import annotations
 
@@ -19,47 +24,20 @@ import ufl
 ETA = 3.0 / (2.0 * math.sqrt(2.0))
 
 
-# ------------------------------------------------------------ double well
+# ------------------------------------------------------------ the laws
 def f(s):
-    """f(s) = (1 − s²)²/4."""
+    """Double well f(s) = (1 − s²)²/4."""
     return (1 - s**2) ** 2 / 4
 
 
-def fprime(s):
-    """f'(s) = s³ − s."""
-    return s**3 - s
-
-
-def fsecond(s):
-    """f''(s) = 3s² − 1."""
-    return 3 * s**2 - 1
-
-
-# ------------------------------------------------------------ deltas
-def zeta(s, eps, eta=ETA):
-    """Regularized surface delta ζ(s) = η ( f(s)/ε + ε|∇s|²/2 ); ζ_φ for s = φ, ζ_c for s = c."""
-    return eta * (f(s) / eps + eps * ufl.inner(ufl.grad(s), ufl.grad(s)) / 2)
-
-
-# ------------------------------------------------------------ constitutive laws
 def kappa(c, kappa_B):
     """Bending rigidity κ(c) = (1 + c)/2 · κ_B + (1 − c)/2 (κ_lo = 1, κ_ld = κ_B)."""
     return (1 + c) / 2 * kappa_B + (1 - c) / 2
 
 
-def dkappa(kappa_B):
-    """κ'(c) = (κ_B − 1)/2."""
-    return (kappa_B - 1) / 2
-
-
 def sigma(c, sigma_S):
     """Surface tension σ(c) = (1 + c)/2 · σ_S + (1 − c)/2."""
     return (1 + c) / 2 * sigma_S + (1 - c) / 2
-
-
-def dsigma(sigma_S):
-    """σ'(c) = (σ_S − 1)/2."""
-    return (sigma_S - 1) / 2
 
 
 def mu(phi, mu_ratio):
@@ -72,51 +50,126 @@ def mobility(s):
     return (1 - s**2) ** 2
 
 
-# ------------------------------------------------------------ curvature
+def area_penalty(S, S0, M_s):
+    """(M_s/2)(S − S₀)²/S₀ for the numbers S = ∫ζ_φ and S₀."""
+    return 0.5 * M_s * (S - S0) ** 2 / S0
+
+
+# ------------------------------------------------------------ derivatives of the laws
+def d(law, x, *args, order: int = 1):
+    """The ``order``-th derivative of ``law(x, *args)`` with respect to x.
+
+    UFL expressions: ``ufl.diff`` at a ``ufl.variable``. Numbers and numpy arrays: a
+    complex step, Im law(x + ih)/h, exact to round-off for the analytic laws here
+    (first order only)."""
+    if isinstance(x, ufl.core.expr.Expr):
+        v = ufl.variable(x)
+        out = law(v, *args)
+        for _ in range(order):
+            out = ufl.diff(out, v)
+        return out
+    if order != 1:
+        raise ValueError("numeric derivatives of order > 1 are not needed")
+    h = 1e-30
+    return (law(x + 1j * h, *args)).imag / h
+
+
+def fprime(s):  # f'(s) = s³ − s for the double well
+    return d(f, s)
+
+
+def fsecond(s):  # f''(s) = 3s² − 1
+    return d(f, s, order=2)
+
+
+def area_tension(S, S0, M_s):  # τ = d/dS of the area penalty: M_s (S − S₀)/S₀
+    return d(area_penalty, S, S0, M_s)
+
+
+# ------------------------------------------------------------ deltas and curvature
+def zeta(s, eps, eta=ETA):
+    """Regularized surface delta ζ(s) = η ( f(s)/ε + ε|∇s|²/2 ); ζ_φ for s = φ, ζ_c for s = c."""
+    return eta * (f(s) / eps + eps * ufl.inner(ufl.grad(s), ufl.grad(s)) / 2)
+
+
 def omega_rhs(phi, v, eps, eta=ETA):
     """Right-hand side of the L² projection of ω = η (f'(φ)/ε − εΔφ), integrated by parts:
 
         ∫ ω v = η ∫ ( f'(φ) v/ε + ε ∇φ·∇v )      (no-flux boundary)
-    """
+
+    It is also the first variation of S = ∫ζ_φ in the direction v (δS/δφ = ω)."""
     return eta * (fprime(phi) * v / eps + eps * ufl.inner(ufl.grad(phi), ufl.grad(v)))
 
 
-# ------------------------------------------------------------ energy terms
-def bending_energy(omega, c, p, eps):
-    """(1/Ca) κ(c) ω²/(2ε_φ): the model's bending energy density."""
-    return kappa(c, p.kappa_B) * omega**2 / (2 * eps) / p.Ca
+def omega_variation(phi, X, r, eps, eta=ETA):
+    """The derivative of ``omega_rhs(φ, X)`` with respect to φ in the direction r,
+
+        η ( f''(φ) r X/ε + ε ∇r·∇X )
+
+    (ω_rhs is linear in ∇φ, and f'' is ``d(f)`` twice). With X = ∂e_bend/∂ω it is
+    the bending part of δF/δφ tested with r (the chain rule through ω(φ)); its
+    strong form is η[f''(φ)X/ε − εΔX]."""
+    return eta * (fsecond(phi) * r * X / eps + eps * ufl.inner(ufl.grad(r), ufl.grad(X)))
 
 
-def bending_energy_sharp(omega, c, p, eps, eta=ETA):
+# ------------------------------------------------------------ energy densities
+def bending_density(omega, c, phys, eps):
+    """e_bend = κ(c) ω²/(2ε_φ Ca): the model's bending energy density."""
+    return kappa(c, phys.kappa_B) * omega**2 / (2 * eps) / phys.Ca
+
+
+def bending_sharp_density(omega, c, phys, eps, eta=ETA):
     """Bending density in sharp-interface (Helfrich) units, κ(c) ω²/(2ε η).
 
     For φ = tanh(r/(√2ε)), ω ≈ −ηε H φ'(r) and ∫φ'² dr = 2√2/(3ε), so
     ∫ω²/(2ε) dr = η² (2√2/3) H²/2 = η H²/2 (η·2√2/3 = 1): dividing by η gives
     ∫κH²/2 dS, i.e. 8πκ for a sphere and πκ/R for a circle of radius R.
     """
-    return kappa(c, p.kappa_B) * omega**2 / (2 * eps * eta)
+    return kappa(c, phys.kappa_B) * omega**2 / (2 * eps * eta)
 
 
-def surface_energy(phi, c, p, eps):
+def tension_density(c, phys, eps_c):
+    """Cs σ(c) + Cn ζ_c(c): the surface and line energies per unit ζ_φ (their ∂/∂ζ_φ)."""
+    return phys.Cs * sigma(c, phys.sigma_S) + phys.Cn * zeta(c, eps_c)
+
+
+def coupling_density(c, omega, z, phys, eps_phi):
+    """κ(c) ω²/(2ε_φ Ca) + Cs σ(c) z: how the membrane energies depend on c at fixed
+    φ (ζ_φ = z) and ω; its c-derivative is the bending and surface part of ζ ω_c."""
+    return kappa(c, phys.kappa_B) * omega**2 / (2 * eps_phi) / phys.Ca + phys.Cs * sigma(c, phys.sigma_S) * z
+
+
+def surface_density(phi, c, phys, eps_phi):
     """Cs σ(c) ζ_φ."""
-    return p.Cs * sigma(c, p.sigma_S) * zeta(phi, eps)
+    return phys.Cs * sigma(c, phys.sigma_S) * zeta(phi, eps_phi)
 
 
-def line_energy(phi, c, p, eps_phi, eps_c):
+def line_density(phi, c, phys, eps_phi, eps_c):
     """Cn ζ_c ζ_φ."""
-    return p.Cn * zeta(c, eps_c) * zeta(phi, eps_phi)
+    return phys.Cn * zeta(c, eps_c) * zeta(phi, eps_phi)
+
+
+def kinetic_density(u, phys):
+    """Re ½|u|² (the kinetic term carries the momentum equation's Re scaling)."""
+    return phys.Re * 0.5 * ufl.inner(u, u)
+
+
+def terms(phi, omega, c, u, phys, eps_phi, eps_c) -> dict:
+    """The free energy's integrands (multiply by dx), by name: bending, bending_sharp
+    (Helfrich units, not part of F), surface, line, kinetic (None without u), and S
+    (the membrane area ∫ζ_φ, which enters F through ``area_penalty``)."""
+    out = {
+        "bending": bending_density(omega, c, phys, eps_phi),
+        "bending_sharp": bending_sharp_density(omega, c, phys, eps_phi),
+        "surface": surface_density(phi, c, phys, eps_phi),
+        "line": line_density(phi, c, phys, eps_phi, eps_c),
+        "S": zeta(phi, eps_phi),
+    }
+    if u is not None:
+        out["kinetic"] = kinetic_density(u, phys)
+    return out
 
 
 def perimeter_density(phi, c, eps_phi, eps_c):
     """ζ_φ ζ_c: its integral is the total l_o/l_d line length (2D: number of points)."""
     return zeta(phi, eps_phi) * zeta(c, eps_c)
-
-
-def area_penalty(S, S0, M_s):
-    """(M_s/2)(S − S₀)²/S₀ for the numbers S = ∫ζ_φ and S₀."""
-    return 0.5 * M_s * (S - S0) ** 2 / S0
-
-
-def kinetic_energy(u):
-    """½|u|²."""
-    return 0.5 * ufl.inner(u, u)

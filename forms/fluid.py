@@ -71,7 +71,7 @@ def F(phi, g, c, omega_c, eps_phi, eta=ETA):
     return g * ufl.grad(phi) - zeta(phi, eps_phi, eta) * c * ufl.grad(omega_c)
 
 
-def tentative_velocity(Vu, u_n, p_n, phi, g, c, omega_c, lam_n, phi_P, dt, p, eps_phi,
+def tentative_velocity(Vu, u_n, p_n, phi, g, c, omega_c, lam_n, phi_P, dt, phys, eps_phi,
                        delta=DELTA_N, source=None, eta=ETA):
     """(a, L) of the tentative velocity ũ (module docstring):
 
@@ -85,7 +85,7 @@ def tentative_velocity(Vu, u_n, p_n, phi, g, c, omega_c, lam_n, phi_P, dt, p, ep
         lam_n: λⁿ (from Step 4 of the previous step).
         phi_P: the φ that Pⁿ is built from (φⁿ: the one λⁿ was computed with).
         dt: Δt (a fem.Constant).
-        p: PhysicsConfig (Re, mu_ratio).
+        phys: PhysicsConfig (Re, mu_ratio).
         eps_phi: ε_φ.
         delta: δ of |∇φ|_δ.
         source: optional body force f (a UFL vector; manufactured solutions), unscaled.
@@ -95,8 +95,8 @@ def tentative_velocity(Vu, u_n, p_n, phi, g, c, omega_c, lam_n, phi_P, dt, p, ep
     u, v = ufl.TrialFunction(Vu), ufl.TestFunction(Vu)
     dx = ufl.dx(domain=Vu.mesh)
     inner, grad = ufl.inner, ufl.grad
-    Re = p.Re
-    a = inner(u, v) / dt * dx + (1.0 / Re) * mu(phi, p.mu_ratio) * inner(D(u), D(v)) * dx
+    Re = phys.Re
+    a = inner(u, v) / dt * dx + (1.0 / Re) * mu(phi, phys.mu_ratio) * inner(D(u), D(v)) * dx
     rhs = (inner(u_n, v) / dt
            + inner(ufl.outer(u_n, u_n), grad(v))
            - inner(grad(p_n), v)

@@ -25,7 +25,8 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 from femvesicle import config
-from femvesicle.composition import CompositionStep, project_omega, run_fixed_membrane
+from femvesicle.composition import CompositionStep, run_fixed_membrane
+from femvesicle.initial import set_omega
 from femvesicle.diagnostics import count_domains
 from femvesicle.forms import energy as E
 from femvesicle.forms.composition import QUADRATURE_DEGREE, QUADRATURE_DEGREE_TIME
@@ -120,7 +121,7 @@ def test_matrix_matches_plain_ufl_form():
     st = fixed_state(cfg, h0=0.25, comm=MPI.COMM_SELF)
     st.c.interpolate(lambda x: 0.3 * np.sin(3 * x[0]) + 0.2 * np.cos(2 * x[1]))
     st.u.interpolate(lambda x: np.stack([x[1], -x[0]]))
-    project_omega(st, cfg)
+    set_omega(st, cfg)
     step = CompositionStep(st, cfg)
     dt = 0.01
     step.assemble(dt)
@@ -178,7 +179,7 @@ def test_conservation_circle(solver):
     assert max(drift) < 1e-10, drift
     assert abs(zeta_mass(st, cfg) - m0) / abs(m0) < 1e-10
     if solver == "iterative":  # the factorization is reused over steps
-        assert stepper.composition.factorizations < 25
+        assert stepper.composition.system.lag.setups < 25
 
 
 @pytest.mark.mpi
@@ -216,7 +217,7 @@ def spinodal_time(cfg) -> float:
 
 
 def _coarsening_run(cfg, st, n_steps, dt):
-    Eline = fem.form(E.line_energy(st.phi, st.c, cfg.physics, cfg.interface.eps_phi, cfg.interface.eps_c) * ufl.dx)
+    Eline = fem.form(E.line_density(st.phi, st.c, cfg.physics, cfg.interface.eps_phi, cfg.interface.eps_c) * ufl.dx)
     rows = []
 
     def record(s, step):

@@ -98,3 +98,60 @@ def test_shipped_configs_load():
     assert len(files) >= 9
     for f in files:
         config.load(f)
+
+
+def test_docs_generated_from_declarations():
+    """docs/configuration.md is what the key declarations generate."""
+    from pathlib import Path
+
+    doc = Path(__file__).parents[1] / "docs" / "configuration.md"
+    assert doc.read_text() == config.docs_markdown(), (
+        "docs/configuration.md is stale: regenerate it with "
+        "`python -m femvesicle.config --docs > docs/configuration.md`")
+
+
+def test_every_key_declared_with_help():
+    keys = config.describe_keys()
+    assert list(keys) == list(config.SECTIONS)
+    for sec, infos in keys.items():
+        cls = config.SECTIONS[sec]
+        assert not cls.__doc__.startswith(cls.__name__ + "("), sec  # a written note, not dataclass's signature
+        for k in infos:
+            assert k.help.strip() and k.allowed and k.doc_default and k.type, (sec, k)
+    mesh = {k.key: k for k in keys["mesh"]}
+    assert mesh["remesher"].allowed == "gmsh, refine" and mesh["half_lengths"].type == "list[float]"
+    assert mesh["band_width"].default is None and mesh["band_width"].doc_default == "6 eps_phi"
+
+
+@pytest.mark.parametrize("override, words", [
+    ("mesh.remesh_every=-1", ["mesh.remesh_every = -1", ">= 0"]),
+    ("vesicle.angle_deg=95", ["vesicle.angle_deg = 95.0", "in [-90, 90]"]),
+    ("interface.delta_zeta=1", ["interface.delta_zeta = 1.0", "in (0, 1)"]),
+    ("physics.M_s=-2", ["physics.M_s = -2.0", ">= 0"]),
+    ("composition.caps=3", ["composition.caps = 3", "1 or 2"]),
+    ("solver.fluid='gmres'", ["solver.fluid = 'gmres'", "one of iterative, direct"]),
+    ("mesh.half_lengths=[2.0, -1.0]", ["mesh.half_lengths[1] = -1.0", "> 0"]),
+])
+def test_range_from_declaration(override, words):
+    with pytest.raises(ConfigError) as e:
+        config.load(overrides=[override])
+    for w in words:
+        assert w in str(e.value), str(e.value)
+
+
+def test_union_key_number_or_choice():
+    """A ``float | str`` key (e.g. a future time.dt = "auto"): numbers get the bounds, strings the choices."""
+    import dataclasses
+
+    @dataclasses.dataclass(frozen=True)
+    class T:
+        dt: float | str = config.key(1e-3, "time step, or auto", choices=("auto",), gt=0)
+
+    f = dataclasses.fields(T)[0]
+    assert config._coerce("time.dt", 2, f.type) == 2.0 and config._coerce("time.dt", "auto", f.type) == "auto"
+    with pytest.raises(ConfigError, match="must be a number or a string"):
+        config._coerce("time.dt", True, f.type)
+    for bad, words in ((-1.0, "> 0"), ("fast", "one of auto")):
+        with pytest.raises(ConfigError, match=words):
+            config._check_key("time.dt", f.metadata, bad)
+    config._check_key("time.dt", f.metadata, "auto")

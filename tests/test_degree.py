@@ -28,8 +28,7 @@ from femvesicle.initial import set_omega
 from femvesicle.membrane import MembraneStep, relax
 from femvesicle.run import run
 from femvesicle.state import integrate
-from helpers import setup, symmetric_state
-from test_membrane import check_relaxation, make_cfg
+from helpers import check_relaxation, membrane_cfg as make_cfg, setup, symmetric_state
 
 EPS = 0.05
 CONT = 0.645  # continuum correction of the circle's bending energy: +0.645 ε²/R² (test_membrane)
@@ -37,7 +36,7 @@ CONT = 0.645  # continuum correction of the circle's bending energy: +0.645 ε²
 
 def circle_bending_error(st, eps, R=1.0, copies=1) -> float:
     """∫ω²/(2εη) (κ = 1) over the mesh × copies (mirror images), / (π/R) − 1."""
-    val = integrate(st.comm, E.bending_energy_sharp(st.omega, fem.Constant(st.mesh, -1.0),
+    val = integrate(st.comm, E.bending_sharp_density(st.omega, fem.Constant(st.mesh, -1.0),
                                                      config.PhysicsConfig(), eps) * ufl.dx)
     return val * copies / (math.pi / R) - 1
 
@@ -211,7 +210,7 @@ def test_sphere_bending_p2_3d():
     st = symmetric_state(comm, cfg, [0.0] * 3, [R + 6 * EPS] * 3, degree=2, band_eps=4.0, h_bulk=0.2)
 
     def err():
-        val = integrate(comm, E.bending_energy_sharp(st.omega, fem.Constant(st.mesh, -1.0),
+        val = integrate(comm, E.bending_sharp_density(st.omega, fem.Constant(st.mesh, -1.0),
                                                       cfg.physics, EPS) * ufl.dx)
         return val * 8 / (8 * math.pi) - 1
 

@@ -22,6 +22,7 @@ from femvesicle.forms.inextensibility import inextensibility, surface_divergence
 from femvesicle.meshes.box import WALL_TAGS
 from femvesicle.solvers import SolverError
 from femvesicle.state import State
+from helpers import fluid_cfg, periodic_mismatch
 
 COMM = MPI.COMM_WORLD
 QUAD = {"quadrature_degree": 8}
@@ -82,29 +83,6 @@ def fit_slope(xs, ys):
     return float(np.polyfit(np.log(xs), np.log(ys), 1)[0])
 
 
-def periodic_mismatch(f, axis, L=1.0):
-    """max |f(x on the + face) − f(matching point on the − face)| over matched dofs (all ranks)."""
-    V = f.function_space
-    bs = V.dofmap.index_map_bs
-    n = V.dofmap.index_map.size_local
-    X = V.tabulate_dof_coordinates()[:n]
-    vals = f.x.array[: n * bs].reshape(n, bs)
-    X = np.concatenate(COMM.allgather(X))
-    vals = np.concatenate(COMM.allgather(vals))
-    plus = np.where(np.isclose(X[:, axis], L))[0]
-    minus = np.where(np.isclose(X[:, axis], -L))[0]
-    key = lambda i: tuple(np.round(np.delete(X[i], axis), 9))  # noqa: E731
-    lookup = {key(i): i for i in minus}
-    worst, matched = 0.0, 0
-    for i in plus:
-        j = lookup.get(key(i))
-        if j is not None:
-            matched += 1
-            worst = max(worst, float(np.abs(vals[i] - vals[j]).max()))
-    assert matched == len(plus) > 0
-    return worst
-
-
 # ---------------------------------------------------------------- manufactured solution
 def bump(s):
     """B(s) = ((1 + cos πs)/2)²: periodic on [−1, 1], B = B' = 0 at s = ±1."""
@@ -150,7 +128,7 @@ def steady_mms(n, kind, steps=40, dt=0.1, Re=1.0, pressure_update="rotational"):
     st = fluid_only_state(msh, ft)
     mms = Manufactured(msh, Re)
     cfg = cfg_for(Re=Re)
-    fl = FluidStep(st, cfg, boundary=kind, source=mms.f, pressure_update=pressure_update)
+    fl = FluidStep(st, fluid_cfg(cfg, kind, pressure_update), source=mms.f)
     st.u.interpolate(fem.Expression(mms.u, st.Vu.element.interpolation_points()))
     change = np.inf
     for _ in range(steps):
@@ -170,7 +148,7 @@ def transient_mms(n, kind, dts, T=0.4, Re=1.0, pressure_update="incremental"):
     for dt in dts:
         st = fluid_only_state(msh, ft)
         mms = Manufactured(msh, Re, a=lambda t: math.cos(2 * t), da=lambda t: -2 * math.sin(2 * t))
-        fl = FluidStep(st, cfg_for(Re=Re), boundary=kind, source=mms.f, pressure_update=pressure_update)
+        fl = FluidStep(st, fluid_cfg(cfg_for(Re=Re), kind, pressure_update), source=mms.f)
         mms.set_time(0.0)
         mms.initialize(st)
         steps = int(round(T / dt))
@@ -204,7 +182,7 @@ def test_flow_none_means_walls_at_rest():
     msh, ft = tagged_box(4)
     st = fluid_only_state(msh, ft)
     cfg = config.load(overrides=["physics.flow='none'", "physics.gamma=3.0"])
-    fl = FluidStep(st, cfg, boundary="box_shear")
+    fl = FluidStep(st, fluid_cfg(cfg, "box_shear"))
     assert fl.boundary.gamma == 0.0
     fl.advance(1e-3)
     assert COMM.allreduce(float(np.abs(st.u.x.array).max()), op=MPI.MAX) < 1e-12
@@ -218,7 +196,7 @@ def test_couette_is_a_fixed_point(kind, dim, n):
     """Paper parameters (Re = 3e-4, Δt = 1e-3): Couette stays Couette to solver tolerance."""
     msh, ft = tagged_box(n, dim)
     st = fluid_only_state(msh, ft)
-    fl = FluidStep(st, cfg_for(dim), boundary=kind)
+    fl = FluidStep(st, fluid_cfg(cfg_for(dim), kind))
     st.u.interpolate(shear(dim))
     exact = fem.Function(st.Vu)
     exact.interpolate(shear(dim))
@@ -241,7 +219,7 @@ def test_viscosity_contrast_path():
     msh, ft = tagged_box(6)
     st = fluid_only_state(msh, ft)
     st.phi.x.array[:] = 1.0
-    fl = FluidStep(st, cfg_for(mu_ratio=4.0), boundary="walls_periodic")
+    fl = FluidStep(st, fluid_cfg(cfg_for(mu_ratio=4.0), "walls_periodic"))
     st.u.interpolate(shear(2))
     exact = fem.Function(st.Vu)
     exact.interpolate(shear(2))
@@ -256,7 +234,7 @@ def test_couette_from_rest_walls_periodic():
     """From rest between the walls: the 1D transient decays geometrically to Couette."""
     msh, ft = tagged_box(8)
     st = fluid_only_state(msh, ft)
-    fl = FluidStep(st, cfg_for(), boundary="walls_periodic")
+    fl = FluidStep(st, fluid_cfg(cfg_for(), "walls_periodic"))
     exact = fem.Function(st.Vu)
     exact.interpolate(shear(2))
     errs = []
@@ -280,7 +258,7 @@ def test_couette_recovers_from_a_perturbation(kind):
     (the slow test runs it to the end)."""
     msh, ft = tagged_box(8)
     st = fluid_only_state(msh, ft)
-    fl = FluidStep(st, cfg_for(), boundary=kind, pressure_update="rotational")
+    fl = FluidStep(st, fluid_cfg(cfg_for(), kind, "rotational"))
     mms = Manufactured(msh, Re=3e-4)
     mms.a.value = 0.5
     st.u.interpolate(fem.Expression(mms.u, st.Vu.element.interpolation_points()))
@@ -303,7 +281,7 @@ def test_couette_perturbation_incremental_slow(kind):
     msh, ft = tagged_box(8)
     st = fluid_only_state(msh, ft)
     cfg = cfg_for()
-    fl = FluidStep(st, cfg, boundary=kind)
+    fl = FluidStep(st, fluid_cfg(cfg, kind))
     mms = Manufactured(msh, Re=3e-4)
     mms.a.value = 0.5
     st.u.interpolate(fem.Expression(mms.u, st.Vu.element.interpolation_points()))
@@ -406,7 +384,7 @@ def test_inextensibility_solves_weak_form(kind):
     """Shear stretches a circle (P:∇u = −n_x n_y ≠ 0): λ solves the weak form (with the
     source's mean removed), has zero mean, and is a tension where the membrane is stretched."""
     cfg, st = circle_in_shear(kind)
-    fl = FluidStep(st, cfg, boundary=kind)
+    fl = FluidStep(st, fluid_cfg(cfg, kind))
     inext = InextensibilityStep(st, cfg, boundary=fl.boundary)
     inext.advance()
     assert abs(COMM.allreduce(fem.assemble_scalar(fem.form(st.lam * ufl.dx)), op=MPI.SUM)) < 1e-10
@@ -442,7 +420,7 @@ def test_inextensibility_solves_weak_form(kind):
 
 def surface_divergence_after_one_step(xi, use_lambda):
     cfg, st = circle_in_shear("box_shear", xi=xi)
-    fl = FluidStep(st, cfg, boundary="box_shear")
+    fl = FluidStep(st, fluid_cfg(cfg, "box_shear"))
     inext = InextensibilityStep(st, cfg, boundary=fl.boundary)
     if use_lambda:
         inext.advance()
@@ -484,7 +462,7 @@ def test_p2_phase_fields(kind):
     st.u.interpolate(shear(2))
     exact = fem.Function(st.Vu)
     exact.interpolate(shear(2))
-    fl = FluidStep(st, cfg, boundary=kind, pressure_update="rotational")
+    fl = FluidStep(st, fluid_cfg(cfg, kind, "rotational"))
     inext = InextensibilityStep(st, cfg, boundary=fl.boundary)
     fl.advance(1e-3)
     assert l2_diff(st.u, exact) < 1e-9
@@ -505,7 +483,7 @@ def test_failed_solve_leaves_state_untouched():
     opts = PETSc.Options()
     opts["velocity_ksp_max_it"] = 1
     try:
-        fl = FluidStep(st, cfg_for(), boundary="box_shear")
+        fl = FluidStep(st, fluid_cfg(cfg_for(), "box_shear"))
     finally:
         opts.delValue("velocity_ksp_max_it")
     st.u.interpolate(shear(2))
@@ -529,7 +507,7 @@ def test_direct_velocity_solver_matches_iterative(kind):
         msh, ft = tagged_box(8)
         st = fluid_only_state(msh, ft)
         cfg = cfg_for().replace(solver={"fluid": solver})
-        fl = FluidStep(st, cfg, boundary=kind)
+        fl = FluidStep(st, fluid_cfg(cfg, kind))
         st.u.interpolate(lambda x: np.stack([x[1] + 0.1 * np.sin(np.pi * x[1]) * np.cos(np.pi * x[0]),
                                              np.zeros_like(x[0])]))
         for dt in (1e-3, 1e-3, 5e-4):
@@ -549,18 +527,18 @@ def test_constant_matrices_assembled_once(kind):
     built once; a Δt change re-assembles the ũ matrix and rebuilds it, once."""
     msh, ft = tagged_box(6)
     st = fluid_only_state(msh, ft)
-    fl = FluidStep(st, cfg_for(), boundary=kind)
+    fl = FluidStep(st, fluid_cfg(cfg_for(), kind))
     st.u.interpolate(shear(2))
-    states = [A.stateGet() for A in (fl._A_u, fl._A_p, fl._M)]
+    states = [A.stateGet() for A in (fl.velocity.A, fl.pressure.A, fl.update.A)]
     for _ in range(4):
         fl.advance(1e-3)
-    assert [A.stateGet() for A in (fl._A_u, fl._A_p, fl._M)] == states
-    assert fl.assemblies == {"velocity": 1, "pressure": 1, "update": 1}
-    assert fl.velocity_pc.setups == 1
+    assert [A.stateGet() for A in (fl.velocity.A, fl.pressure.A, fl.update.A)] == states
+    assert (fl.velocity.assemblies, fl.pressure.assemblies, fl.update.assemblies) == (1, 1, 1)
+    assert fl.velocity.lag.setups == 1
     for _ in range(3):
         fl.advance(5e-4)
-    assert fl.assemblies["velocity"] == 2 and fl.velocity_pc.setups == 2
-    assert [A.stateGet() for A in (fl._A_p, fl._M)] == states[1:]
+    assert fl.velocity.assemblies == 2 and fl.velocity.lag.setups == 2
+    assert [A.stateGet() for A in (fl.pressure.A, fl.update.A)] == states[1:]
     fl.destroy()
 
 
@@ -584,7 +562,7 @@ def test_viscosity_contrast_lagged_preconditioner_matches_direct(kind):
         moving_disc(st, 0)
         opts["velocity_pc_lag"] = 3
         try:
-            fl = FluidStep(st, cfg_for(mu_ratio=5.0).replace(solver={"fluid": solver}), boundary=kind)
+            fl = FluidStep(st, fluid_cfg(cfg_for(mu_ratio=5.0).replace(solver={"fluid": solver}), kind))
         finally:
             opts.delValue("velocity_pc_lag")
         st.u.interpolate(shear(2))
@@ -593,9 +571,9 @@ def test_viscosity_contrast_lagged_preconditioner_matches_direct(kind):
             fl.advance(1e-3)
         res[solver], fls[solver] = st.u.x.array.copy(), fl
     it, di = fls["iterative"], fls["direct"]
-    assert it.assemblies["velocity"] == di.assemblies["velocity"] == 8  # construction + every step
-    assert it.velocity_pc.setups == 3  # steps 1, 4, 7
-    assert di.velocity_pc.setups == 7  # a factorization is never reused for a changed matrix
+    assert it.velocity.assemblies == di.velocity.assemblies == 8  # construction + every step
+    assert it.velocity.lag.setups == 3  # steps 1, 4, 7
+    assert di.velocity.lag.setups == 7  # a factorization is never reused for a changed matrix
     scale = COMM.allreduce(np.abs(res["direct"]).max(), op=MPI.MAX)
     diff = COMM.allreduce(np.abs(res["direct"] - res["iterative"]).max(), op=MPI.MAX)
     assert diff < 1e-8 * scale, diff / scale
@@ -609,14 +587,14 @@ def test_lagged_preconditioner_failure_rebuilds():
     msh, ft = tagged_box(8)
     st = fluid_only_state(msh, ft)
     moving_disc(st, 0)
-    fl = FluidStep(st, cfg_for(mu_ratio=5.0), boundary="box_shear")
+    fl = FluidStep(st, fluid_cfg(cfg_for(mu_ratio=5.0), "box_shear"))
     st.u.interpolate(shear(2))
     fl.advance(1e-3)
-    fl._ksp_u.setTolerances(max_it=1)
+    fl.velocity.ksp.setTolerances(max_it=1)
     moving_disc(st, 1)
     with pytest.raises(SolverError, match="velocity_"):
         fl.advance(1e-3)
-    assert fl.velocity_pc.setups == 2  # the lagged try, then a rebuild
+    assert fl.velocity.lag.setups == 2  # the lagged try, then a rebuild
     fl.destroy()
 
 
@@ -629,16 +607,16 @@ def test_componentwise_mass_product():
 
     msh, ft = tagged_box(6)
     st = fluid_only_state(msh, ft)
-    fl = FluidStep(st, cfg_for(), boundary="walls_periodic")
-    assert fl._M_op is not fl._M and fl._M_op.getType() == "python"
-    x, y = fl._M.createVecs()
+    fl = FluidStep(st, fluid_cfg(cfg_for(), "walls_periodic"))
+    assert fl.update.op is not fl.update.A and fl.update.op.getType() == "python"
+    x, y = fl.update.A.createVecs()
     z = y.duplicate()
     x.setRandom()
-    fl._M.mult(x, y)
-    fl._M_op.mult(x, z)
+    fl.update.A.mult(x, y)
+    fl.update.op.mult(x, z)
     z.axpy(-1.0, y)
     assert z.norm() <= 1e-15 * y.norm()
-    assert componentwise(fl._A_u, 2) is fl._A_u
+    assert componentwise(fl.velocity.A, 2) is fl.velocity.A
     for v in (x, y, z):
         v.destroy()
     fl.destroy()

@@ -12,78 +12,24 @@ from __future__ import annotations
 import logging
 import math
 
-import gmsh
 import numpy as np
 import pytest
 import ufl
 from dolfinx import fem
-from dolfinx.io import gmshio
 from mpi4py import MPI
 
-from femvesicle import config, geometry
+from femvesicle import geometry
 from femvesicle.forms import energy as E
 from femvesicle.membrane import MembraneEnergy, MembraneStep, relax
+from femvesicle.initial import set_reference_area
 from femvesicle.state import State, solve_mass
+from helpers import band_mesh, check_relaxation, membrane_cfg as make_cfg
 
 EPS = 0.05
 SQ2 = math.sqrt(2.0)
 
 
 # ---------------------------------------------------------------- set-up helpers
-def band_mesh(comm, lo, hi, h, h_bulk, band, dist_expr):
-    """gmsh box [lo, hi] with cell size h where the MathEval |distance| is below band."""
-    dim = len(lo)
-    err = None
-    if comm.rank == 0:
-        try:
-            gmsh.initialize(readConfigFiles=False)
-            for k, v in (("General.Terminal", 0), ("Mesh.MeshSizeFromPoints", 0),
-                         ("Mesh.MeshSizeFromCurvature", 0), ("Mesh.MeshSizeExtendFromBoundary", 0),
-                         ("Mesh.Algorithm", 6), ("Mesh.Algorithm3D", 1)):
-                gmsh.option.setNumber(k, v)
-            occ = gmsh.model.occ
-            if dim == 2:
-                occ.addRectangle(lo[0], lo[1], 0.0, hi[0] - lo[0], hi[1] - lo[1])
-            else:
-                occ.addBox(*lo, *(b - a for a, b in zip(lo, hi)))
-            occ.synchronize()
-            gmsh.model.addPhysicalGroup(dim, [t for _, t in gmsh.model.getEntities(dim)], 1)
-            fld = gmsh.model.mesh.field
-            d = fld.add("MathEval")
-            fld.setString(d, "F", dist_expr)
-            t = fld.add("Threshold")
-            for key, val in (("InField", d), ("SizeMin", h), ("SizeMax", h_bulk),
-                             ("DistMin", band), ("DistMax", band + 4 * h_bulk)):
-                fld.setNumber(t, key, val)
-            fld.setAsBackgroundMesh(t)
-            gmsh.model.mesh.generate(dim)
-        except Exception as e:  # noqa: BLE001 - must reach the other ranks
-            err = str(e)
-    err = comm.bcast(err, root=0)  # an exception on rank 0 alone would hang the others
-    if err:
-        raise RuntimeError(err)
-    try:
-        msh, _, _ = gmshio.model_to_mesh(gmsh.model, comm, 0, gdim=dim)
-    finally:
-        if comm.rank == 0:
-            gmsh.finalize()
-    return msh
-
-
-def make_cfg(dim, shape, axes=None, radius=1.0, eps=EPS, h=EPS / 2, physics=None, dt=1e-3):
-    ves = {"shape": shape, "radius": radius}
-    if axes is not None:
-        ves["axes"] = list(axes)
-    return config.from_dict({
-        # the config box is only validated here; the meshes are built below
-        "mesh": {"dim": dim, "h_membrane": h, "h_bulk": max(h, 0.2), "half_lengths": [2.0] * dim},
-        "vesicle": ves,
-        "interface": {"eps_phi": eps, "eps_c": eps},
-        "physics": physics or {},
-        "time": {"dt": dt},
-    })
-
-
 def vesicle_state(comm, cfg, lo, hi, band_eps=6.0, h_bulk=0.2):
     """State on a band mesh of [lo, hi]: φ = tanh(−d/(√2ε)), c = −1 (l_o), u = 0, ω(φ) projected."""
     dim, eps = cfg.mesh.dim, cfg.interface.eps_phi
@@ -93,6 +39,7 @@ def vesicle_state(comm, cfg, lo, hi, band_eps=6.0, h_bulk=0.2):
     st.phi.interpolate(lambda x: np.tanh(-geometry.signed_distance(x, cfg.vesicle, dim) / (SQ2 * eps)))
     st.c.x.array[:] = -1.0
     solve_mass(E.omega_rhs(st.phi, ufl.TestFunction(st.V), eps), st.V, st.omega)
+    set_reference_area(st, cfg)
     return st
 
 
@@ -102,18 +49,6 @@ def max_abs(comm, a):
 
 def l2(comm, f):
     return math.sqrt(comm.allreduce(fem.assemble_scalar(fem.form(f * f * ufl.dx)), op=MPI.SUM))
-
-
-def check_relaxation(energies, rel_phi=1e-10):
-    """F non-increasing at every step, ∫φ conserved; returns the S/S₀ − 1 history."""
-    F = np.array([e["total"] for e in energies])
-    dF = np.diff(F)
-    # round-off of F (~1e2) is ~1e-13: "non-increasing" up to 1e-12 relative
-    assert dF.max() <= 1e-12 * abs(F[0]), f"F increased at step {int(dF.argmax())}: dF = {dF.max():.3e}"
-    assert F[-1] < F[0]
-    I = np.array([e["phi_integral"] for e in energies])
-    assert np.abs(I - I[0]).max() <= rel_phi * abs(I[0])
-    return np.array([e["S"] for e in energies])
 
 
 # ---------------------------------------------------------------- steady states
@@ -251,7 +186,7 @@ def bending_sharp(comm, dim, R, eps, h_over_eps, band_eps=4.0):
     w.interpolate(_omega_exact(dim, R, eps))
     p = make_cfg(dim, "circle" if dim == 2 else "sphere", radius=R, eps=eps, h=h).physics
     c = fem.Constant(msh, -1.0)  # κ(−1) = 1
-    val = comm.allreduce(fem.assemble_scalar(fem.form(E.bending_energy_sharp(w, c, p, eps) * ufl.dx)),
+    val = comm.allreduce(fem.assemble_scalar(fem.form(E.bending_sharp_density(w, c, p, eps) * ufl.dx)),
                          op=MPI.SUM) * 2 ** dim
     exact = math.pi / R if dim == 2 else 8 * math.pi
     return val / exact - 1
@@ -310,13 +245,11 @@ def time_errors(comm, dts, T, h=0.04):
     """‖φ_Δt(T) − φ_{Δt/2}(T)‖ for successive Δt on one ellipse mesh (quadrant)."""
     cfg = make_cfg(2, "ellipse", axes=(1.0, 0.7), h=h)
     st = vesicle_state(comm, cfg, [0.0, 0.0], [1.4, 1.1])
-    phi0, S0 = st.phi.x.array.copy(), None
+    phi0 = st.phi.x.array.copy()
     finals = []
     for dt in dts:
         st.phi.x.array[:] = phi0
-        st.S0 = S0 if S0 is not None else float("nan")
         step = MembraneStep(st, cfg)
-        S0 = st.S0
         for _ in range(round(T / dt)):
             step.advance(dt)
         finals.append(st.phi.x.array.copy())
@@ -374,8 +307,7 @@ def test_time_step_warnings(comm, caplog):
     assert "exceeds" in caplog.text
     caplog.clear()
     st.phi.interpolate(lambda x: np.tanh(-geometry.signed_distance(x, cfg.vesicle, 2) / (2 * SQ2 * EPS)))
-    st.S0 = float("nan")
-    step = MembraneStep(st, cfg.replace(time={"dt": 1e-2}))
+    set_reference_area(st, cfg)
     with caplog.at_level(logging.WARNING, logger="femvesicle"):
-        step.advance(1e-2)
+        relax(st, cfg.replace(time={"dt": 1e-2}), 1)
     assert "explicit area tension" in caplog.text

@@ -26,9 +26,10 @@ from femvesicle.fluid import FluidStep
 from femvesicle.forms import energy as E
 from femvesicle.meshes import box
 from femvesicle.membrane import MembraneEnergy, MembraneStep
+from femvesicle.initial import set_reference_area
 from femvesicle.state import State
 
-from test_fluid import periodic_mismatch
+from helpers import fluid_cfg, periodic_mismatch
 
 COMM = MPI.COMM_WORLD
 SQ2 = math.sqrt(2.0)
@@ -72,6 +73,7 @@ def periodic_state(msh, cfg, vesicle, center, periods, c_of_x):
     st.c.interpolate(c_of_x)
     st.phi.x.scatter_forward()
     st.c.x.scatter_forward()
+    set_reference_area(st, cfg)
     return st
 
 
@@ -146,7 +148,7 @@ def test_vesicle_across_the_periodic_face_relaxes_as_the_centred_one():
     for cx in (0.0, L):
         st = periodic_state(msh, cfg, cfg.vesicle, (cx, 0.0), {0: 2 * L}, cap_c(0.1))
         rows, mem, comp = run_split(st, cfg, n_steps)
-        assert mem.space is not None and comp.space is not None
+        assert mem.space.mpc is not None and comp.space.mpc is not None
         out[cx] = st, rows
     (st0, rows0), (st1, rows1) = out[0.0], out[L]
     for key in ("total", "bending", "line", "surface", "S", "phi_integral", "zc"):
@@ -169,7 +171,7 @@ def test_vesicle_across_the_periodic_face_relaxes_as_the_centred_one():
     # Control: no-flux at x = ±1 cuts the crossing vesicle (bending differs by 5e-4 relative).
     st = periodic_state(msh, cfg, cfg.vesicle, (L, 0.0), {0: 2 * L}, cap_c(0.1))
     rows, mem, _ = run_split(st, cfg.replace(physics={"boundary": "box_shear"}), n_steps)
-    assert mem.space is None
+    assert mem.space.mpc is None
     assert abs(rows[-1]["bending"] - rows1[-1]["bending"]) > 1e-4 * rows1[-1]["bending"]
 
 
@@ -184,7 +186,7 @@ def test_iterative_solvers_with_periodic_constraints():
         rows, mem, comp = run_split(st, cfg, 4)
         res[solver] = st, rows, mem
     (sd, rd, _), (si, ri, mi) = res["direct"], res["iterative"]
-    assert mi.n_factorizations < 4
+    assert mi.system.lag.setups < 4
     assert abs(rd[-1]["total"] - ri[-1]["total"]) < 1e-8 * abs(rd[-1]["total"])
     assert rel_drift(ri, "phi_integral") < 1e-10 and rel_drift(ri, "zc") < 1e-10
     for name in FIELDS:
@@ -253,9 +255,9 @@ def test_couette_3d_on_the_periodic_gmsh_box():
         st.phi.x.array[:] = -1.0
         if not periodic:
             with pytest.raises(BoundaryError, match="periodic faces do not match"):
-                FluidStep(st, cfg, boundary="walls_periodic")
+                FluidStep(st, fluid_cfg(cfg, "walls_periodic"))
             continue
-        fl = FluidStep(st, cfg, boundary="walls_periodic")
+        fl = FluidStep(st, fluid_cfg(cfg, "walls_periodic"))
         st.u.interpolate(shear)
         exact = fem.Function(st.Vu)
         exact.interpolate(shear)

@@ -1,0 +1,169 @@
+"""One definition per law: editing κ(c) or σ(c) in forms/energy.py changes the steps.
+
+The laws are replaced here by nonlinear ones (monkeypatching ``energy.kappa`` and
+``energy.sigma``, what a user does by editing them). The composition step's
+chemical potential, the membrane step's bending term and the diagnostics must
+follow: their assembled derivative terms equal central finite differences of the
+energy written with the same laws, and the no-flow free energy still decreases.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import ufl
+from dolfinx import fem, mesh
+from mpi4py import MPI
+
+from femvesicle import config, geometry
+from femvesicle.composition import CompositionStep
+from femvesicle.forms import energy as E
+from femvesicle.forms.composition import QUADRATURE_DEGREE
+from femvesicle.forms.membrane import bending_variation
+from femvesicle.initial import phi_profile, set_omega, set_reference_area
+from femvesicle.membrane import MembraneEnergy
+from femvesicle.state import State
+from femvesicle.stepper import NoFlow
+
+COMM = MPI.COMM_WORLD
+
+
+def kappa_geometric(c, kappa_B):
+    """κ = κ_B^((1+c)/2): 1 at c = −1, κ_B at c = +1, positive for every c (c is a harmonic
+    extension off the membrane and leaves [−1, 1] there; a law that turns negative there,
+    such as a quadratic, makes the bending term indefinite and the run explode)."""
+    return ufl.exp((1 + c) / 2 * math.log(kappa_B))
+
+
+def sigma_smooth(c, sigma_S):
+    """σ = 1 + (σ_S − 1)(1 + tanh c)/2-like, positive and bounded for every c."""
+    return 1 + (sigma_S - 1) * (1 + ufl.tanh(c)) / 2
+
+
+@pytest.fixture
+def nonlinear_laws(monkeypatch):
+    monkeypatch.setattr(E, "kappa", kappa_geometric)
+    monkeypatch.setattr(E, "sigma", sigma_smooth)
+
+
+def ellipse_state(cfg, n=40):
+    msh = mesh.create_rectangle(COMM, [[-1.5, -1.5], [1.5, 1.5]], [n, n])
+    st = State.on_mesh(msh)
+    eps = cfg.interface.eps_phi
+    st.phi.interpolate(lambda x: phi_profile(geometry.signed_distance(x, cfg.vesicle, 2), eps))
+    st.c.interpolate(lambda x: np.tanh((x[0] - 0.2) / (math.sqrt(2) * cfg.interface.eps_c)))
+    set_omega(st, cfg, method="projection")
+    set_reference_area(st, cfg)
+    return st
+
+
+def make_cfg(**physics):
+    phys = {"kappa_B": 0.4, "sigma_S": 0.6, "Ca": 2.0, "Cs": 3.0, "Cn": 0.3, "M_s": 100.0, **physics}
+    return config.from_dict({"mesh": {"h_membrane": 0.1, "h_bulk": 0.25},
+                             "vesicle": {"shape": "ellipse", "axes": [1.0, 0.6]},
+                             "interface": {"eps_phi": 0.1, "eps_c": 0.1, "delta_zeta": 1e-14},
+                             "physics": phys, "time": {"dt": 1e-3}})
+
+
+def assemble(form) -> float:
+    return COMM.allreduce(fem.assemble_scalar(fem.form(form)), op=MPI.SUM)
+
+
+def directions(V, k=3, seed=1):
+    """Smooth test directions in V (interpolated trigonometric fields)."""
+    out = []
+    for j in range(k):
+        v = fem.Function(V)
+        v.interpolate(lambda x, j=j: np.sin((j + 1) * x[0] + 0.3) * np.cos((2 - j) * x[1] + 0.1 * j))
+        out.append(v)
+    return out
+
+
+def central_difference(F, h=1e-4):
+    """(F(h) − F(−h))/(2h) for F quartic in h at most: error O(h²)·F''' ~ 1e-8 relative."""
+    return (F(h) - F(-h)) / (2 * h)
+
+
+def test_composition_chemical_potential_is_the_c_derivative(nonlinear_laws):
+    """The ω_c row of the assembled composition system at (c = cⁿ, ω_c = 0) is minus the first
+    variation δE/δc of the bending, surface and line energies at fixed φ, ω (the linearization
+    about cⁿ is exact there), with the κ'' and σ'' terms of the edited laws in the matrix."""
+    cfg = make_cfg()
+    st = ellipse_state(cfg)
+    step = CompositionStep(st, cfg)
+    step.assemble(1e-3)
+    p, i = cfg.physics, cfg.interface
+    dx = ufl.dx(metadata={"quadrature_degree": QUADRATURE_DEGREE})  # the step's rule: FD is then exact
+
+    c_dofs, omega_c_dofs = step.system._maps
+    x = step.system.w
+    x.x.array[:] = 0.0
+    x.x.array[c_dofs] = st.c.x.array  # (c, ω_c) = (cⁿ, 0)
+    r = step.A.createVecRight()
+    step.A.mult(x.vector, r)
+    r.axpy(-1.0, step.b)
+    n_own = st.V.dofmap.index_map.size_local
+    c0, c_h = st.c.x.array.copy(), fem.Function(st.V)
+
+    for v in directions(st.V):
+        def energy(h, v=v):
+            c_h.x.array[:] = c0 + h * v.x.array
+            return assemble((E.bending_density(st.omega, c_h, p, i.eps_phi)
+                             + E.surface_density(st.phi, c_h, p, i.eps_phi)
+                             + E.line_density(st.phi, c_h, p, i.eps_phi, i.eps_c)) * dx)
+        assembled = -COMM.allreduce(float(r.array_r[omega_c_dofs[:n_own]] @ v.x.array[:n_own]), op=MPI.SUM)
+        assert assembled == pytest.approx(central_difference(energy), rel=1e-6)
+    r.destroy()
+    step.destroy()
+
+
+def test_bending_term_of_g_is_the_chain_rule_through_omega(nonlinear_laws):
+    """The bending part of the g row is ∫X·(∂ω_rhs/∂φ)[r] with X = ∂e_bend/∂ω: X matches the
+    finite difference of the bending energy in ω, and the row that of ∫ω_rhs(φ + h r, X) in φ."""
+    cfg = make_cfg()
+    st = ellipse_state(cfg)
+    p, eps = cfg.physics, cfg.interface.eps_phi
+    dx = ufl.dx(metadata={"quadrature_degree": 8})
+    X = E.d(lambda w: E.bending_density(w, st.c, p, eps), st.omega)  # a function of ω, c only
+    phi0, om0 = st.phi.x.array.copy(), st.omega.x.array.copy()
+    for s in directions(st.V):
+        def bend(h, s=s):
+            st.omega.x.array[:] = om0 + h * s.x.array
+            return assemble(E.bending_density(st.omega, st.c, p, eps) * dx)
+        fd = central_difference(bend)
+        st.omega.x.array[:] = om0
+        assert assemble(X * s * dx) == pytest.approx(fd, rel=1e-6)
+    for r in directions(st.V):
+        def weak_omega(h, r=r):
+            st.phi.x.array[:] = phi0 + h * r.x.array
+            return assemble(E.omega_rhs(st.phi, X, eps) * dx)
+        fd = central_difference(weak_omega)
+        st.phi.x.array[:] = phi0
+        assert assemble(bending_variation(st.phi, st.omega, st.c, r, p, eps) * dx) == pytest.approx(fd, rel=1e-6)
+
+
+def relax_no_flow(cfg, steps=15, dt=2e-3):
+    """F (MembraneEnergy, the laws in force) after each of ``steps`` membrane + composition steps."""
+    st = ellipse_state(cfg)
+    stepper = NoFlow(st, cfg)
+    energy = MembraneEnergy(st, cfg, space=stepper.membrane.scalar_space)
+    F = [energy()["total"]]
+    for _ in range(steps):
+        stepper.advance(dt)
+        F.append(energy()["total"])
+    return np.array(F), st.c.x.array.copy()
+
+
+def test_no_flow_energy_decreases_with_nonlinear_laws(monkeypatch):
+    """Membrane + composition steps without flow: F with the edited κ, σ is non-increasing at
+    every step, and the composition evolves differently from the linear laws' (the edit acts)."""
+    cfg = make_cfg()
+    _, c_linear = relax_no_flow(cfg)
+    monkeypatch.setattr(E, "kappa", kappa_geometric)
+    monkeypatch.setattr(E, "sigma", sigma_smooth)
+    F, c_nonlinear = relax_no_flow(cfg)
+    assert np.diff(F).max() <= 1e-12 * abs(F[0]), f"F increased: {np.diff(F).max():.3e}"
+    assert F[-1] < F[0]
+    change = COMM.allreduce(float(np.abs(c_nonlinear - c_linear).max()), op=MPI.MAX)
+    assert change > 1e-4, change
