@@ -313,9 +313,21 @@ class FluidBoundary:
                 f"(facet tags {', '.join(map(str, self.wall_tags))}); p, λ pure Neumann")
 
 
-def _wall_dofs(Vu, box: Box, facet_tags, tags):
-    """Velocity dofs on the facets with the given tags (geometry if facet_tags is None)."""
-    mesh = Vu.mesh
+def wall_tags(kind: str, dim: int) -> tuple[int, ...]:
+    """Facet tags (meshes.box.WALL_TAGS) that carry the wall velocity: the two walls
+    normal to y (2D) / z (3D) with walls_periodic, every face with box_shear."""
+    if kind not in KINDS:
+        raise BoundaryError(f"boundary = {kind!r} must be one of {', '.join(KINDS)}")
+    if kind == "walls_periodic":
+        ax = "xyz"[dim - 1]
+        return (WALL_TAGS[ax + "-"], WALL_TAGS[ax + "+"])
+    return tuple(sorted(WALL_TAGS.values()))[: 2 * dim]
+
+
+def _wall_dofs(Vu, box: Box, facet_tags, tags, mesh=None):
+    """Velocity dofs on the facets with the given tags (geometry if facet_tags is None);
+    Vu may be a (sub-space, collapsed space) pair, then pass ``mesh``."""
+    mesh = mesh if mesh is not None else Vu.mesh
     fdim = mesh.topology.dim - 1
     if facet_tags is not None:
         facets = np.concatenate([facet_tags.find(t) for t in tags]).astype(np.int32)
@@ -344,16 +356,10 @@ def fluid_boundary(kind: str, V, Vu, facet_tags=None, gamma: float = 0.0) -> Flu
         gamma: shear rate of the wall velocity (0 for physics.flow = "none").
     Collective.
     """
-    if kind not in KINDS:
-        raise BoundaryError(f"boundary = {kind!r} must be one of {', '.join(KINDS)}")
     mesh = Vu.mesh
     box = Box.of(mesh)
     dim = box.dim
-    if kind == "walls_periodic":
-        wall = box.wall_axis
-        tags = (WALL_TAGS["xyz"[wall] + "-"], WALL_TAGS["xyz"[wall] + "+"])
-    else:
-        tags = tuple(sorted(WALL_TAGS.values()))[: 2 * dim]
+    tags = wall_tags(kind, dim)
     if facet_tags is not None:
         have = set(np.unique(facet_tags.values).tolist())
         have = set().union(*mesh.comm.allgather(have))

@@ -87,7 +87,7 @@ class CompositionStep:
         self.W = mixed_space(mesh, state.degree)
         self.phi_n = fem.Function(state.V, name="phi_n")
         self.phi_n.x.array[:] = state.phi.x.array
-        self.dt = fem.Constant(mesh, PETSc.ScalarType(cfg.time.dt))
+        self.dt = fem.Constant(mesh, PETSc.ScalarType(cfg.time.first_dt))
         self.delta = fem.Constant(mesh, PETSc.ScalarType(i.delta_zeta))
         a, L = composition_forms(self.W, state.c, state.phi, self.phi_n, state.omega, state.u,
                                  cfg.physics, i.eps_phi, i.eps_c, self.dt, self.delta,
@@ -165,7 +165,7 @@ def run_fixed_membrane(state, cfg, n_steps: int, dt: float | Callable[[int], flo
     KSP, ``mass()``).
     """
     stepper = FixedMembraneComposition(state, cfg)
-    dt_of = dt if callable(dt) else (lambda k, d=(cfg.time.dt if dt is None else dt): d)
+    dt_of = dt if callable(dt) else (lambda k, d=(cfg.time.first_dt if dt is None else dt): d)
     for k in range(1, n_steps + 1):
         h = float(dt_of(k))
         stepper.advance(h)

@@ -122,15 +122,32 @@ class InterfaceConfig:
 
 @dataclass(frozen=True)
 class TimeConfig:
-    """Time stepping."""
-    dt: float = key(1e-3, "time step Δt", gt=0)
+    """Time stepping. With `dt = "auto"` each step is accepted or rejected by an accuracy estimate of φ and u
+    (femvesicle/timestep.py, docs/coupled.md); a rejected step leaves no trace in the output."""
+    dt: float | str = key(1e-3, "time step Δt, or \"auto\": chosen per step by the accuracy estimate (tol) "
+                          "between dt_min and dt_max", gt=0, choices=("auto",))
     t_end: float = key(0.0, "end time; 0 sets up the vesicle and writes its diagnostics only", ge=0)
+    dt_min: float = key(1e-5, "with dt = \"auto\": the first and the smallest step", gt=0)
+    dt_max: float = key(0.05, "with dt = \"auto\": the largest step", gt=0)
+    tol: float = key(1e-3, "with dt = \"auto\": the accepted local error per step, max |φ error| and "
+                     "max |u error| / (γ H) (docs/coupled.md)", gt=0)
+
+    @property
+    def auto(self) -> bool:
+        return self.dt == "auto"
+
+    @property
+    def first_dt(self) -> float:
+        """Δt of the first step (dt, or dt_min with "auto")."""
+        return self.dt_min if self.auto else self.dt
 
 
 @dataclass(frozen=True)
 class OutputConfig:
     """What the run folder gets, and how often."""
-    every: int = key(10, "write fields and diagnostics every this many steps", ge=1)
+    every: int = key(10, "write fields and diagnostics every this many steps (time.dt a number)", ge=1)
+    interval: float = key(0.05, "with time.dt = \"auto\": write fields and diagnostics at multiples of this "
+                          "time (the steps before each are evened out to land on it)", gt=0)
     xdmf: bool = key(True, "write the fields to fields.xdmf (false: diagnostics only)")
 
 
@@ -148,6 +165,20 @@ class SolverConfig:
     fluid: str = key("iterative", "tentative velocity. iterative: CG + one BoomerAMG V-cycle per velocity component, "
                      "scales to 3D (docs/fluid.md); direct: one MUMPS factorization reused while the matrix is "
                      "constant, the cheaper choice in 2D", choices=("iterative", "direct"))
+    coupling: str = key("split", "split: the paper's four steps, membrane force and transport explicit (Δt bounded "
+                        "by the capillary and bending limits, docs/coupled.md); implicit: membrane and flow in one "
+                        "linear system per step, energy-stable for any Δt (docs/coupled.md)",
+                        choices=("split", "implicit"))
+    coupled: str = key("iterative", "coupling = implicit: iterative (GMRES preconditioned by a kept MUMPS LU, "
+                       "refactored when GMRES needs many iterations) or direct (MUMPS LU every step)",
+                       choices=("iterative", "direct"))
+    newton_max: int = key(10, "coupling = implicit: Newton iterations per step at most; not converged by then "
+                          "is a solver failure (1: one linearized step, accepted as it is)", ge=1)
+    newton_tol: float = key(1e-6, "coupling = implicit: Newton stops when max |δφ| of an iteration is below this",
+                            gt=0)
+    area: str = key("multiplier", "coupling = implicit: multiplier (a global tension solved in the step holds "
+                    "S = S₀ to first order; the penalty M_s stays) or penalty (M_s alone)",
+                    choices=("multiplier", "penalty"))
     lam_update: str = key("accumulate", "accumulate: λⁿ⁺¹ = λⁿ + δλ, an Uzawa iteration; paper: λⁿ⁺¹ = δλ "
                           "(docs/coupled.md, \"Local inextensibility\")", choices=("accumulate", "paper"))
 
@@ -291,6 +322,8 @@ def _check_key(label: str, m, v):
     ch = m["choices"]
     if ch and v is not None and isinstance(v, str) == isinstance(ch[0], str):
         allowed = "one of " + ", ".join(ch) if isinstance(v, str) else " or ".join(map(str, ch))
+        if isinstance(v, str) and _range_text(m):  # a number-or-string key, e.g. time.dt
+            allowed = f"a number {_range_text(m)} or {allowed}"
         _check(v in ch, f"{label} = {v!r} must be {allowed}")
     if v is not None and not isinstance(v, (str, bool)) and _range_text(m):
         _check(all(m[k] is None or op(v, m[k]) for k, (op, _, _) in _BOUNDS.items()),
@@ -328,6 +361,9 @@ def validate(cfg: Config) -> None:
 
     if c.init in ("random", "caps", "domains"):
         _check(0.0 < c.a_ld < 1.0, f"composition.a_ld = {c.a_ld} must be in (0, 1) for init = {c.init!r}")
+    t = cfg.time
+    if t.auto:
+        _check(t.dt_min <= t.dt_max, f"time.dt_min = {t.dt_min} must be <= time.dt_max = {t.dt_max}")
     if c.init == "domains" and dim == 3:
         _check(c.n_domains in (6, 12), f"composition.n_domains = {c.n_domains} must be 6 or 12 in 3D (octahedron, icosahedron)")
 

@@ -190,8 +190,8 @@ class FluidStep:
         bu, bp = self.boundary.velocity, self.boundary.constrained(Vp)
         bcs = self.boundary.bcs_u
 
-        self.dt = fem.Constant(mesh, PETSc.ScalarType(cfg.time.dt))
-        self._dt_assembled = float(cfg.time.dt)  # the ũ matrix below is assembled with it
+        self.dt = fem.Constant(mesh, PETSc.ScalarType(cfg.time.first_dt))
+        self._dt_assembled = float(cfg.time.first_dt)  # the ũ matrix below is assembled with it
         self.u_tilde = fem.Function(Vu, name="u_tilde")
         self.p_tilde = fem.Function(Vp, name="p_tilde")
         self.phi_P = fem.Function(V, name="phi_P")
@@ -295,7 +295,7 @@ class FluidStep:
         alone. Returns transfer.divergence_norms of u before and after."""
         from femvesicle.transfer import divergence_norms
 
-        dt = self.cfg.time.dt
+        dt = self.cfg.time.first_dt
         before = divergence_norms(self.state.u)
         self.u_tilde.x.array[:] = self.state.u.x.array
         mode, self.pressure_update = self.pressure_update, "incremental"  # no μ∇·ũ term in p

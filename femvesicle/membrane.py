@@ -176,7 +176,7 @@ class MembraneStep:
         self.W = fem.FunctionSpace(mesh, mixed_element(mesh, state.degree))  # V × V × V
         self.space = phase_space(self.W, cfg)
         self.scalar_space = phase_space(state.V, cfg)
-        self.dt = fem.Constant(mesh, PETSc.ScalarType(cfg.time.dt))  # Δt
+        self.dt = fem.Constant(mesh, PETSc.ScalarType(cfg.time.first_dt))  # Δt
         self.tau = fem.Constant(mesh, PETSc.ScalarType(0.0))  # τⁿ = M_s (S(φⁿ) − S₀)/S₀
         # b̃ⁿ as a function of V, so that ∇b̃ⁿ exists (it contains |∇cⁿ|²)
         self._b = Projector(self.scalar_space, lambda v: b_expression(state.c, state.omega_c, p, i.eps_c) * v,
@@ -189,7 +189,7 @@ class MembraneStep:
             fem.form(a), fem.form(L), self.space, self.prefix, ITERATIVE if iterative else DIRECT,
             fields=(state.phi, state.omega, state.g), guess="fields" if iterative else None,
             lag={"max_age": 10**9, "max_its": refactor_its} if iterative else None)
-        self.check_dt(cfg.time.dt)
+        self.check_dt(cfg.time.first_dt)
 
     def area(self) -> float:
         """S(φ) = ∫ζ_φ of the State's φ."""
@@ -233,7 +233,7 @@ def relax(state, cfg, n_steps: int, dt: float | None = None, callback=None,
     the start and after every step (n_steps + 1 dicts). ``callback(state,
     energies)`` runs after every step; raise from it to stop.
     """
-    dt = cfg.time.dt if dt is None else dt
+    dt = cfg.time.first_dt if dt is None else dt
     step = step or MembraneStep(state, cfg)
     energy = MembraneEnergy(state, cfg, space=step.scalar_space)
     feedback = AreaFeedback(cfg)

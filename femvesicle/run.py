@@ -25,6 +25,7 @@ from femvesicle.initial import initial_state
 from femvesicle.io import RunWriter, check_output_dir, logger, setup_logging
 from femvesicle.progress import Progress
 from femvesicle.solvers import SolverError
+from femvesicle.timestep import StepControl
 
 
 def run_mode(cfg) -> str:
@@ -75,24 +76,8 @@ def run(cfg=None, out: str | Path | None = None, quiet: bool = False, overwrite:
                     row["a_ld"], row["E_total"])
         if run_mode(cfg) != "setup":
             run.start()
-            dt, n = cfg.time.dt, max(1, math.ceil(cfg.time.t_end / cfg.time.dt - 1e-9))
             with Progress(comm, cfg.time.t_end, quiet) as bar:
-                for k in range(1, n + 1):
-                    run.steps.advance(dt)
-                    state = run.state
-                    if not state.all_finite():  # steps refuse NaN solves; this guards the rest
-                        raise SolverError(f"non-finite fields after step {k} (t = {k * dt:.6g}); "
-                                          f"nothing of this step was written; reduce time.dt")
-                    state.step, state.t = k, k * dt
-                    due = k < n and run.policy is not None and run.policy.due(state)
-                    if k % cfg.output.every == 0 or k == n:
-                        bar.update(state.t, dt, run.output(writer, remesh_next=due))
-                    else:
-                        bar.update(state.t, dt)
-                    # after the output: a row describes the solved state, not the
-                    # transferred one (whose ω, g are interpolated until the next step)
-                    if due:
-                        run.remesh(writer)
+                run.loop(writer, bar)
     logger.info("done: %d output rows in %s", len(run.rows), out)
     return RunResult(out=out, rows=run.rows, state=run.state)
 
@@ -103,7 +88,7 @@ class _Run:
     def __init__(self, state, cfg):
         self.state, self.cfg, self.rows = state, cfg, []
         self.diag = Diagnostics(state, cfg)
-        self.steps = None
+        self.steps = self.control = None
         self.policy = None
         if cfg.mesh.adapt:
             from femvesicle.adapt import RemeshPolicy
@@ -112,6 +97,54 @@ class _Run:
 
     def start(self) -> None:
         self.steps = make_stepper(self.state, self.cfg)
+        self.control = StepControl(self.state, self.cfg)
+        self.control.start()
+
+    def loop(self, writer, bar) -> None:
+        """Steps to time.t_end. Fixed Δt: n = ⌈t_end/Δt⌉ steps, output every output.every.
+        time.dt = "auto": StepControl chooses Δt and rejects steps; the steps up to the
+        next output time k·output.interval (or t_end) are evened out to land on it."""
+        cfg, ctrl = self.cfg, self.control
+        t_end, auto, interval = cfg.time.t_end, cfg.time.auto, cfg.output.interval
+        n = None if auto else max(1, math.ceil(t_end / cfg.time.dt - 1e-9))
+        k, t, j = 0, 0.0, 1  # steps taken, time, index of the next output time (auto)
+        while (t < t_end and t_end - t > 1e-12 * t_end) if auto else k < n:
+            if auto:  # equal steps up to the next output time: no short step before it
+                target = min(j * interval, t_end)
+                dt = (target - t) / math.ceil((target - t) / ctrl.dt - 1e-9)
+            else:
+                dt = cfg.time.dt
+            rec, rejected = ctrl.attempt(self.steps, dt)
+            if rejected:
+                continue
+            state = self.state
+            if not state.all_finite():  # steps refuse NaN solves; this guards the rest
+                raise SolverError(f"non-finite fields after step {k + 1} (t = {t + dt:.6g}); "
+                                  f"nothing of this step was written; reduce time.dt")
+            k += 1
+            if auto:
+                t = target if dt >= target - t - 1e-12 * max(1.0, t) else t + dt
+                out = t >= j * interval - 1e-12 * max(1.0, t) or t >= t_end
+                last = t_end - t <= 1e-12 * t_end
+                while j * interval <= t + 1e-12 * max(1.0, t):
+                    j += 1
+            else:
+                t = k * dt
+                last = k == n
+                out = k % cfg.output.every == 0 or last
+            state.step, state.t = k, t
+            due = not last and self.policy is not None and self.policy.due(state)
+            if out:
+                bar.update(t, dt, self.output(writer, remesh_next=due))
+            else:
+                bar.update(t, dt)
+            # after the output: a row describes the solved state, not the
+            # transferred one (whose ω, g are interpolated until the next step)
+            if due:
+                self.remesh(writer)
+                ctrl.rebuild(self.state)
+        if auto:
+            logger.info("adaptive dt: %d steps accepted, %d rejected", ctrl.accepted, ctrl.rejected)
 
     def output(self, writer, remesh_next: bool = False) -> dict:
         row = self.diag.row(self.state)
@@ -139,7 +172,7 @@ class _Run:
         # transfer's own divergence-free projection imposes Dirichlet values on every
         # wall: with periodic walls the new fluid step's projection (MPC) does the job.
         periodic = self.cfg.physics.boundary == "walls_periodic"
-        fluid = run_mode(self.cfg) == "coupled"
+        fluid = run_mode(self.cfg) == "coupled" and self.cfg.solver.coupling == "split"
         old_div = divergence_norms(self.state.u) if periodic and fluid else None
         self.state = remesh(self.state, self.cfg, project_velocity=False if periodic else None)
         self.diag = Diagnostics(self.state, self.cfg)

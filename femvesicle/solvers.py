@@ -320,24 +320,37 @@ class LinearSystem:
         solution with the MPC slaves zeroed (the reduced solution is 0 there)."""
         if self.guess == "fields":
             self.gather()
-            if self.x is not self.w.vector:  # the guess lives in the MPC-layout vector
-                n = self.space.V.dofmap.index_map.size_local * self.space.V.dofmap.index_map_bs
-                with self.x.localForm() as loc:
-                    loc.array[:n] = self.w.x.array[:n]
-                self.x.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
+            self._w_to_x()
         elif self.guess == "previous" and len(self._slaves):
             with self.x.localForm() as loc:
                 loc.array[self._slaves] = 0.0
 
-    def solve(self, what: str) -> Record:
+    def _w_to_x(self) -> None:
+        """``w`` as the initial guess: into the MPC-layout vector (slaves zero) if separate."""
+        if self.x is self.w.vector:
+            return
+        n = self.space.V.dofmap.index_map.size_local * self.space.V.dofmap.index_map_bs
+        with self.x.localForm() as loc:
+            loc.array[:n] = self.w.x.array[:n]
+            loc.array[self.space.is_slave_owned().nonzero()[0]] = 0.0
+        self.x.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
+
+    def solve(self, what: str, guess: str | None = None) -> Record:
         """Solve A x = b (b assembled by the caller), retrying once with a fresh
         preconditioner when a stale one failed; then x into ``w`` (ghosts, MPC
-        slaves) and a finiteness check on every rank. Returns this solve's Record.
+        slaves) and a finiteness check on every rank. ``guess`` overrides the system's
+        guess for this solve: "zero", or "w" (the current ``w``). Returns this solve's Record.
         Raises SolverError; ``fields`` are untouched either way."""
         t0 = time.perf_counter()
         builds = self.lag.setups
         for retry in (False, True):
-            self.load_guess()
+            if guess == "zero":
+                with self.x.localForm() as loc:
+                    loc.set(0.0)
+            elif guess == "w":
+                self._w_to_x()
+            else:
+                self.load_guess()
             self.lag.prepare()
             try:
                 its = solve(self.ksp, self.b, self.x, what)

@@ -47,10 +47,10 @@ class Coupled:
         self.feedback = AreaFeedback(cfg)
         logger.info("inextensibility %s", f"on (xi = {p.xi:g})" if p.inextensibility else "off (lambda = 0)")
         dt_max = capillary_dt(cfg)
-        if cfg.time.dt > dt_max:
-            logger.warning("time.dt = %g exceeds the explicit membrane-force limit %.2g "
-                           "(0.5 min(mu) h_membrane / (Cs max(sigma)), docs/coupled.md): "
-                           "the energy may grow", cfg.time.dt, dt_max)
+        if cfg.time.auto or cfg.time.dt > dt_max:
+            logger.warning("time.dt = %s exceeds the explicit membrane-force limit %.2g of the split scheme "
+                           "(0.5 min(mu) h_membrane / (Cs max(sigma)), docs/coupled.md): the energy may grow; "
+                           "solver.coupling = \"implicit\" has no such limit", cfg.time.dt, dt_max)
 
     def advance(self, dt: float) -> Record:
         S_old = self.membrane.area()
@@ -96,5 +96,7 @@ class FixedMembrane:
 
 def make(state, cfg, mode: str):
     cls = {"coupled": Coupled, "no-flow": NoFlow, "fixed-membrane": FixedMembrane}[mode]
+    if mode == "coupled" and cfg.solver.coupling == "implicit":
+        from femvesicle.coupled import ImplicitCoupled as cls
     logger.info("stepper: %s (%s)", mode, cls.__doc__.strip().splitlines()[0])
     return cls(state, cfg)

@@ -1,0 +1,240 @@
+"""``solver.coupling = "implicit"``: the membrane and the flow in one system per step
+(forms.coupled), then the composition step with the new velocity.
+
+    (u, p, φ, ω, g, λ)ⁿ⁺¹   backward Euler, Newton with the exact Jacobian
+                            (``ufl.derivative``), ≤ solver.newton_max iterations
+                            until max |δφ| ≤ solver.newton_tol
+    (c, ω_c)ⁿ⁺¹             CompositionStep, advected by uⁿ⁺¹, with ζ(φⁿ⁺¹), ωⁿ⁺¹
+
+The coupling terms cancel in the discrete energy law of the converged step
+(forms/coupled.py, docs/coupled.md), so Δt is set by accuracy (``time.dt =
+"auto"``, femvesicle.timestep), not by the explicit capillary and bending limits of
+the split scheme. A Newton iteration that does not converge raises SolverError:
+with ``time.dt = "auto"`` the step is then retried with a smaller Δt.
+
+Why Newton with the exact Jacobian. A single step linearized the way the split
+scheme's Step 1 is (f'' frozen in the bending term, the coupling geometry at φⁿ)
+breaks the translation and rotation invariance of the linearized operator: at
+Ca = 0.01, where the area-holding tension is strongly negative (τ_S ≈ −400), a
+translating mode then grew by 5.9× per step at Δt = 0.01 (power iteration on the
+step map; 1.6× at 3·10⁻³, 0.995 at 10⁻³). With the exact Jacobian the same runs
+decay (docs/coupled.md, "Why the exact Jacobian").
+
+Area. With ``solver.area = "multiplier"`` (default) a global tension τ_S is an
+unknown with the constraint S(φⁿ⁺¹) = S₀. In each Newton iteration it is a Schur
+step on one number: J x₀ = −F and J x₁ = −∂F/∂τ (two solves, one matrix), δτ from
+the linearized constraint S(φᵏ) + ∫ω_S(φᵏ)(δφ₀ + δτ δφ₁) = S₀ (ω_S = δS/δφ),
+δw = x₀ + δτ x₁; at convergence S(φⁿ⁺¹) = S₀ to round-off. The explicit penalty
+M_s stays in the tension as in Step 1 (and in E_area). ``"penalty"``: the penalty
+alone.
+
+Constants. p̂ and λ̂ are fixed at one dof each, near a box corner, far from the
+membrane (``pin``): p is then shifted to zero mean; λ's level is a uniform
+tension, held by the pin, the global part of the area being τ_S's.
+
+Solver (``solver.coupled``): "iterative" (default) = GMRES preconditioned by a
+MUMPS LU of an earlier Jacobian, kept over iterations and steps and refactored when
+GMRES needs more than ``refactor_its`` iterations; "direct" = MUMPS every
+iteration. Options prefix ``coupled_``; the fieldsplit names are forms.coupled.FIELDS
+(index sets per field).
+"""
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+import ufl
+from dolfinx import fem
+from mpi4py import MPI
+from petsc4py import PETSc
+
+from femvesicle.boundary import Box, ConstrainedSpace, _wall_dofs, periodic_mpc, shear_profile, wall_tags
+from femvesicle.composition import CompositionStep
+from femvesicle.fluid import default_gamma
+from femvesicle.forms import coupled as forms
+from femvesicle.forms import energy as E
+from femvesicle.forms.membrane import b_expression, quadrature_degree
+from femvesicle.membrane import is_periodic, phase_space
+from femvesicle.solvers import DIRECT, LinearSystem, Projector, Record, SolverError, lagged_lu
+
+log = logging.getLogger("femvesicle")
+
+ITERATIVE = lagged_lu(rtol=1e-10, atol=1e-14)
+PREFIX = "coupled_"
+
+
+def pin(W, i: int, point) -> fem.DirichletBC:
+    """A zero Dirichlet condition on sub-space i of W at its dof nearest to ``point``
+    (the same dof on any number of ranks: nearest over all ranks, ties by coordinates)."""
+    Vi, _ = W.sub(i).collapse()
+    comm = W.mesh.comm
+    dim = W.mesh.geometry.dim
+    X = Vi.tabulate_dof_coordinates()[: Vi.dofmap.index_map.size_local, :dim]
+    best = (np.inf, ())
+    if len(X):
+        k = int(np.argmin(np.linalg.norm(X - point, axis=1)))
+        best = (float(np.linalg.norm(X[k] - point)), tuple(np.round(X[k], 12)))
+    x0 = np.array(min(comm.allgather(best))[1])
+    dofs = fem.locate_dofs_geometrical((W.sub(i), Vi),
+                                       lambda x: np.all(np.abs(x[:dim].T - x0) < 1e-10, axis=1))
+    zero = fem.Function(Vi)
+    return fem.dirichletbc(zero, dofs, W.sub(i))
+
+
+class ImplicitCoupled:
+    """The coupled stepper with solver.coupling = "implicit" (module docstring).
+
+    Reads and writes the State's u, p, φ, ω, g, λ (p and λ in the paper's units,
+    p = p̂/Re, λ = λ̂/Re), then c, ω_c by the composition step."""
+
+    W: fem.FunctionSpace  # P2ᵈ × P1 × Pk⁴ (u, p̂, φ, ω, g, λ̂)
+    w: fem.Function  # the Newton iterate
+    system: LinearSystem  # J δw = −F (forms.coupled), prefix coupled_
+    composition: CompositionStep
+    tau_S: float  # the area multiplier (0 with solver.area = "penalty")
+
+    def __init__(self, state, cfg, refactor_its: int = 15):
+        if not np.isfinite(state.S0):
+            raise ValueError("ImplicitCoupled: State.S0 (the reference area) is not set")
+        self.state, self.cfg = state, cfg
+        p, i = cfg.physics, cfg.interface
+        mesh, dim = state.mesh, state.dim
+        self.W = W = fem.FunctionSpace(mesh, forms.mixed_element(mesh, state.degree))
+        box = Box.of(mesh)
+        V0, _ = W.sub(0).collapse()
+        self.u_wall = fem.Function(V0, name="u_wall")
+        self.u_wall.interpolate(shear_profile(default_gamma(cfg), dim))
+        walls = _wall_dofs((W.sub(0), V0), box, state.facet_tags, wall_tags(p.boundary, dim), mesh=mesh)
+        corner = box.lo + 0.05 * (box.hi - box.lo)  # far from the vesicle, inside the box
+        # Newton increments: zero on the walls and at the pinned p̂, λ̂ dofs (the iterate keeps them)
+        self._zero_u = fem.Function(V0)
+        bcs = [fem.dirichletbc(self._zero_u, walls, W.sub(0)), pin(W, 1, corner), pin(W, 5, corner)]
+        self._wall_bc = fem.dirichletbc(self.u_wall, walls, W.sub(0))
+        mpc = None
+        if is_periodic(cfg):
+            subs = [W.sub(0).sub(j) for j in range(dim)] + [W.sub(k) for k in range(1, 6)]
+            mpc = periodic_mpc(W, box, bcs, subspaces=subs)
+        self.space = ConstrainedSpace(W, mpc)
+
+        self.dt = fem.Constant(mesh, PETSc.ScalarType(cfg.time.first_dt))
+        self.tau = fem.Constant(mesh, PETSc.ScalarType(0.0))  # the penalty's tension + τ_S
+        self._b = Projector(phase_space(state.V, cfg), lambda v: b_expression(state.c, state.omega_c, p, i.eps_c) * v,
+                            "coupled_b_")
+        self.p_hat = fem.Function(state.Vp, name="p_hat")
+        self.lam_hat = fem.Function(state.V, name="lam_hat")
+        self.p_hat.x.array[:] = p.Re * state.p.x.array
+        self.lam_hat.x.array[:] = p.Re * state.lam.x.array
+        self.w = fem.Function(W, name="coupled_iterate")
+        F = forms.coupled_residual(W, self.w, state, self._b.out, self.tau, self.dt, p, i.eps_phi,
+                                   qdeg=quadrature_degree(state.degree) or 2 * state.degree + 4,
+                                   u_inflow=None if mpc is not None else self.u_wall)
+        J = ufl.derivative(F, self.w, ufl.TrialFunction(W))
+        iterative = cfg.solver.coupled == "iterative"
+        self.system = LinearSystem(
+            fem.form(J), fem.form(-F), self.space, PREFIX, ITERATIVE if iterative else DIRECT, bcs=bcs,
+            fields=(state.u, self.p_hat, state.phi, state.omega, state.g, self.lam_hat), splits=forms.FIELDS,
+            lag={"max_age": 10**9, "max_its": refactor_its} if iterative else None)
+        self.newton_max, self.newton_tol = cfg.solver.newton_max, cfg.solver.newton_tol
+        self.newton_its = 0
+        self.multiplier = cfg.solver.area == "multiplier"
+        self.tau_S = 0.0
+        phi_w = ufl.split(self.w)[forms.FIELDS.index("phi")]
+        self._S_w = fem.form(E.zeta(phi_w, i.eps_phi) * ufl.dx(domain=mesh))
+        if self.multiplier:
+            self._e_form = fem.form(forms.area_column(W, self.w))
+            self._e = self.space.new_vector()
+            self._b0 = self.space.new_vector()
+            self._x1 = fem.Function(W)
+            dw = ufl.split(self.system.w)[forms.FIELDS.index("phi")]
+            dx1 = ufl.split(self._x1)[forms.FIELDS.index("phi")]
+            self._ell_0 = fem.form(forms.area_functional(dw, phi_w, i.eps_phi, mesh))
+            self._ell_1 = fem.form(forms.area_functional(dx1, phi_w, i.eps_phi, mesh))
+        self._S = fem.form(E.zeta(state.phi, i.eps_phi) * ufl.dx(domain=mesh))
+        self._p_integral = fem.form(self.p_hat * ufl.dx(domain=mesh))
+        self._volume = mesh.comm.allreduce(fem.assemble_scalar(fem.form(1.0 * ufl.dx(domain=mesh))), op=MPI.SUM)
+        self.composition = CompositionStep(state, cfg)
+        n = W.dofmap.index_map.size_global
+        log.info("coupling: implicit, (u, p, phi, omega, g, lambda) in one system of %d dofs (%s, up to %d Newton "
+                 "iterations), area %s", n, cfg.solver.coupled, self.newton_max, cfg.solver.area)
+
+    def _sum(self, form) -> float:
+        return self.state.comm.allreduce(fem.assemble_scalar(form), op=MPI.SUM)
+
+    def area(self) -> float:
+        return self._sum(self._S)
+
+    def advance(self, dt: float) -> Record:
+        """One step n → n+1 of length dt: Newton on the fully implicit coupled system
+        with the exact (UFL) Jacobian, the area multiplier solved in each iteration.
+        Raises SolverError with the State untouched."""
+        t0 = time.perf_counter()
+        s, sys, Re = self.state, self.system, self.cfg.physics.Re
+        self.dt.value = dt
+        tau_pen = E.area_tension(self.area(), s.S0, self.cfg.physics.M_s)
+        self._b()
+        sys.gather(self.w)  # the iterate starts at the State (u on the walls: the wall velocity)
+        fem.set_bc(self.w.vector, [self._wall_bc])
+        self.w.x.scatter_forward()
+        phi_map = sys._maps[forms.FIELDS.index("phi")]
+        tau_S = self.tau_S
+        rec = Record()
+        for k in range(self.newton_max):
+            self.tau.value = tau_pen + tau_S
+            rec = rec + self._newton_step()
+            if self.multiplier:
+                tau_S += self._d_tau
+            change = s.comm.allreduce(float(np.abs(sys.w.x.array[phi_map]).max()), op=MPI.MAX)
+            self.w.x.array[:] += sys.w.x.array
+            if change <= self.newton_tol:
+                break
+        else:
+            if self.newton_max > 1:
+                raise SolverError(f"coupled step: Newton did not converge in {self.newton_max} iterations "
+                                  f"(last change of phi {change:.3g} > solver.newton_tol = {self.newton_tol:g}) "
+                                  f"at t = {s.t:.6g}, dt = {dt:g}; reduce time.dt")
+        self.newton_its, self.tau_S = k + 1, tau_S
+        if not s.comm.allreduce(bool(np.isfinite(self.w.x.array).all()), op=MPI.LAND):
+            raise SolverError("coupled step: non-finite iterate; the state is left at the previous step")
+        sys.store(self.w)
+        mean = self._sum(self._p_integral) / self._volume
+        s.p.x.array[:] = (self.p_hat.x.array - mean) / Re
+        s.lam.x.array[:] = self.lam_hat.x.array / Re
+        rec = rec + self.composition.advance(dt)
+        rec.seconds = time.perf_counter() - t0
+        return rec
+
+    def _newton_step(self) -> Record:
+        """J δw = −F at the iterate, with the area multiplier's Schur step (its change
+        δτ in ``_d_tau``); δw is left in ``system.w``."""
+        s, sys = self.state, self.system
+        sys.assemble_matrix()
+        sys.assemble_rhs()
+        if not self.multiplier:
+            return sys.solve("coupled step", guess="zero")
+        sys.b.copy(self._b0)
+        self.space.rhs(self._e_form, self._e)  # −∂F/∂τ (zero on every Dirichlet row)
+        sys.b, self._e = self._e, sys.b
+        try:
+            rec = sys.solve("coupled step (area multiplier column)", guess="zero")
+        finally:
+            sys.b, self._e = self._e, sys.b
+        self._x1.x.array[:] = sys.w.x.array
+        self._b0.copy(sys.b)
+        rec = rec + sys.solve("coupled step", guess="zero")
+        # S(φᵏ) + ∫ω_S(φᵏ)(δφ₀ + δτ δφ₁) = S₀
+        self._d_tau = (s.S0 - self._sum(self._S_w) - self._sum(self._ell_0)) / self._sum(self._ell_1)
+        sys.w.x.array[:] += self._d_tau * self._x1.x.array
+        return rec
+
+    def history(self) -> list[fem.Function]:
+        """Functions beyond the State that the next step reads (for snapshots and checkpoints)."""
+        return [self.p_hat, self.lam_hat, self.composition.phi_n]
+
+    def destroy(self) -> None:
+        self.system.destroy()
+        self._b.destroy()
+        self.composition.destroy()
+        if self.multiplier:
+            self._e.destroy()
+            self._b0.destroy()

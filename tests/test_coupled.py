@@ -1,0 +1,171 @@
+"""The implicitly coupled step (solver.coupling = "implicit", femvesicle.coupled) and the
+adaptive time step (time.dt = "auto", femvesicle.timestep). Numbers measured are in
+docs/coupled.md."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import ufl
+from dolfinx import fem
+from mpi4py import MPI
+
+from femvesicle import config
+from femvesicle.coupled import ImplicitCoupled
+from femvesicle.initial import set_omega
+from femvesicle.forms.coupled import FIELDS
+from femvesicle.io import read_csv
+from femvesicle.run import run
+from femvesicle.solvers import SolverError
+from femvesicle.timestep import EnergyMonitor, StepControl
+from helpers import assert_same_columns, run_on_all_ranks_and_one, setup
+
+COMM = MPI.COMM_WORLD
+#: the main job's coarse 2D vesicle (h = ε = 0.1): a few tenths of a second per step
+COARSE = ["mesh.h_membrane=0.1", "mesh.h_bulk=0.25", "interface.eps_phi=0.1", "interface.eps_c=0.1",
+          "composition.a_ld=0.7", "solver.coupling='implicit'"]
+
+
+def coupled(extra=()):
+    cfg, st, _ = setup(COARSE + list(extra))
+    return cfg, st, ImplicitCoupled(st, cfg)
+
+
+def integral(st, expr) -> float:
+    return COMM.allreduce(fem.assemble_scalar(fem.form(expr * ufl.dx(domain=st.mesh))), op=MPI.SUM)
+
+
+def block(A, rows, cols):
+    return A.createSubMatrix(rows, cols)
+
+
+def field_is(W, name):
+    """Owned W dofs of one field, in the collapsed space's order (the same basis order for
+    fields of the same element)."""
+    from petsc4py import PETSc
+
+    k = FIELDS.index(name)
+    Vk, m = W.sub(k).collapse()
+    bs = Vk.dofmap.index_map_bs
+    m = np.asarray(m)[: Vk.dofmap.index_map.size_local * bs]
+    start = W.dofmap.index_map.local_range[0]
+    return PETSc.IS().createGeneral((m + start).astype(PETSc.IntType), comm=W.mesh.comm), Vk
+
+
+@pytest.mark.parametrize("boundary", ["box_shear", "walls_periodic"])
+def test_coupling_blocks_cancel_in_the_energy_law(boundary):
+    """The φ transport by u and the membrane force on u are one form with its arguments
+    exchanged: in the Jacobian A_φu = −Δt A_ugᵀ exactly (the φ row is multiplied by Δt),
+    and the λ column of the momentum is the transpose of the λ row's u part: A_uλ = A_λuᵀ."""
+    cfg, st, step = coupled(["physics.flow='shear'", f"physics.boundary='{boundary}'"])
+    dt = 0.02
+    step.dt.value = dt
+    step._b()
+    step.system.gather(step.w)  # the Jacobian at the State
+    step.system.assemble_matrix()
+    A, W = step.system.A, step.W
+    (iu, _), (iphi, Vphi), (ig, Vg), (ilam, _) = (field_is(W, n) for n in ("u", "phi", "g", "lam"))
+    assert np.allclose(Vphi.tabulate_dof_coordinates(), Vg.tabulate_dof_coordinates())
+    A_phiu, A_ug = block(A, iphi, iu), block(A, iu, ig)
+    D = A_ug.copy()
+    D.transpose()
+    D.scale(-dt)
+    D.axpy(-1.0, A_phiu)
+    assert D.norm() <= 1e-12 * A_phiu.norm(), D.norm() / A_phiu.norm()
+    A_ulam, A_lamu = block(A, iu, ilam), block(A, ilam, iu)
+    D = A_lamu.copy()
+    D.transpose()
+    D.axpy(-1.0, A_ulam)
+    assert D.norm() <= 1e-12 * A_ulam.norm()
+    step.destroy()
+
+
+@pytest.mark.parametrize("dt", [0.01, 0.05])
+@pytest.mark.parametrize("Ca", [0.01, 36.0])
+def test_quiescent_energy_never_increases(Ca, dt):
+    """Walls at rest: F (diagnostics' E_total) is non-increasing at every step at Δt far
+    above the split scheme's capillary limit (0.5 h/Cs = 1.9e-3 here) and at a Ca where its
+    bending limit is far lower still; ∫φ is conserved and the area held. ω starts as the
+    discrete one of φ⁰ (the L² projection): the analytic initial ω (initial.set_omega's
+    default) has a different bending energy (+7 % here), which the first step replaces."""
+    cfg, st, step = coupled(["physics.flow='quiescent'", f"physics.Ca={Ca}"])
+    set_omega(st, cfg, method="projection")
+    energy = EnergyMonitor(st, cfg)
+    phi0, S0 = integral(st, st.phi), st.S0
+    F = [energy()]
+    for _ in range(6):
+        step.advance(dt)
+        F.append(energy())
+    F = np.array(F)
+    assert np.diff(F).max() <= 1e-12 * abs(F[0]), np.diff(F)
+    assert abs(integral(st, st.phi) - phi0) <= 1e-10 * abs(phi0)
+    assert abs(step.area() / S0 - 1) < 1e-5
+    step.destroy()
+
+
+def test_area_held_in_shear_and_penalty_shrinks_it():
+    """In shear the multiplier holds S to first order (|S/S₀ − 1| ~ 1e-6); the penalty alone
+    lets surface tension shrink it toward −Cs/M_s = −1.35 %."""
+    out = {}
+    for area in ("multiplier", "penalty"):
+        cfg, st, step = coupled(["physics.flow='shear'", "physics.boundary='walls_periodic'",
+                                 f"solver.area='{area}'"])
+        for _ in range(5):
+            step.advance(0.01)
+        out[area] = step.area() / st.S0 - 1
+        step.destroy()
+    assert abs(out["multiplier"]) < 2e-5, out
+    assert out["penalty"] < -1e-3, out
+
+
+@pytest.mark.mpi
+def test_same_diagnostics_on_any_number_of_ranks(shared_tmp):
+    cfg = config.load(overrides=COARSE + ["physics.flow='shear'", "physics.boundary='walls_periodic'",
+                                          "time.dt=0.02", "time.t_end=0.1", "output.every=1"])
+    a, b = run_on_all_ranks_and_one(cfg, shared_tmp)
+    assert len(a["t"]) == 6
+    assert_same_columns(a, b, 1e-8)
+
+
+class _FailOnce:
+    """A stepper that scribbles on the State and raises on its first step."""
+
+    def __init__(self, inner, state):
+        self.inner, self.state, self.failed = inner, state, False
+
+    def history(self):
+        return self.inner.history()
+
+    def advance(self, dt):
+        if not self.failed:
+            self.failed = True
+            self.state.phi.x.array[:] += 0.1
+            raise SolverError("injected")
+        return self.inner.advance(dt)
+
+
+def test_rejected_step_leaves_no_trace():
+    """A failed attempt restores the State bit for bit and shrinks Δt; the retry is accepted."""
+    cfg, st, step = coupled(["physics.flow='shear'", "physics.boundary='walls_periodic'", "time.dt='auto'",
+                             "time.dt_min=1e-4"])
+    ctrl = StepControl(st, cfg)
+    ctrl.start()
+    before = {n: getattr(st, n).x.array.copy() for n in ("phi", "omega", "g", "c", "u", "p", "lam")}
+    flaky = _FailOnce(step, st)
+    rec, reason = ctrl.attempt(flaky, 4e-4)
+    assert rec is None and "injected" in reason and ctrl.dt == pytest.approx(2e-4)
+    for n, a in before.items():
+        assert np.array_equal(getattr(st, n).x.array, a), n
+    rec, reason = ctrl.attempt(flaky, ctrl.dt)
+    assert reason is None and rec.iterations > 0
+    step.destroy()
+
+
+def test_auto_dt_rows_on_output_times(tmp_path):
+    """time.dt = "auto": rows at exactly k·output.interval, Δt grows from dt_min, the area is held."""
+    cfg = config.load(overrides=COARSE + ["physics.flow='shear'", "physics.boundary='walls_periodic'",
+                                          "time.dt='auto'", "time.t_end=0.12", "output.interval=0.04"])
+    res = run(cfg, out=tmp_path / "auto", quiet=True)
+    d = read_csv(res.out / "diagnostics.csv")
+    assert np.array_equal(d["t"], [0.0, 0.04, 0.08, 0.12])
+    assert np.abs(d["area"] / d["area"][0] - 1).max() < 2e-5
+    assert res.state.step < 60  # Δt grew: ~0.12/60 would be 2e-3
