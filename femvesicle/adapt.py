@@ -45,7 +45,7 @@ from mpi4py import MPI
 
 from femvesicle import geometry
 from femvesicle.meshes.box import WALL_TAGS, build_box_mesh
-from femvesicle.transfer import conserved, relative_change, transfer_state
+from femvesicle.transfer import relative_change, transfer_state
 
 log = logging.getLogger("femvesicle")
 

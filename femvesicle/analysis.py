@@ -8,10 +8,24 @@ steadily, clockwise in the shear u = (γy, 0) (negative rate).
 """
 from __future__ import annotations
 
+import csv
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
+
+# Ring axis in the body frame -> name (femvesicle.surface, femvesicle.regimes).
+RING_ORIENTATION = {"vorticity": "vertical", "normal": "lateral", "long": "waist"}
+
+
+def read_csv(path: str | Path) -> dict[str, np.ndarray]:
+    """diagnostics.csv as columns of floats (no dolfinx: report and classify read it)."""
+    with open(path, newline="") as fh:
+        reader = csv.DictReader(fh)
+        rows = list(reader)
+        names = reader.fieldnames or []
+    return {k: np.array([float(r[k]) for r in rows]) for k in names}
 
 
 def _window(t: np.ndarray, t_from: float) -> np.ndarray:

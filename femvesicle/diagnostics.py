@@ -20,7 +20,10 @@ same terms the split steps differentiate, so what is plotted is what is modelled
   (P:∇u = ∇_Γ·u, forms.inextensibility), which local inextensibility (λ) suppresses;
 - n_ld_domains, n_lo_domains: connected components of c > 0 / c < 0 among the
   nodes of V (P1: mesh vertices; P2: vertices and edge midpoints) on the membrane
-  (|φ| < band), gathered on rank 0.
+  (|φ| < band), gathered on rank 0 (the volumetric count; it merges domains thinner
+  than the band);
+- the surface columns (femvesicle.surface.SURFACE_COLUMNS, docs/regimes.md): domains,
+  rings and the l_d position counted on the membrane surface φ_h = 0 itself.
 """
 from __future__ import annotations
 
@@ -34,11 +37,12 @@ from mpi4py import MPI
 
 from femvesicle.forms import energy as E
 from femvesicle.forms.inextensibility import surface_divergence
+from femvesicle.surface import SURFACE_COLUMNS, surface_columns
 
 COLUMNS = ("t", "volume", "area", "reduced_volume", "theta_deg", "a_ld", "perimeter",
            "E_bend", "E_surf", "E_line", "E_area", "E_kin", "E_total",
            "n_ld_domains", "n_lo_domains", "E_bend_sharp", "ld_angle_deg",
-           "surface_divergence")
+           "surface_divergence") + SURFACE_COLUMNS
 
 
 def reduced_volume(V: float, S: float, dim: int) -> float:
@@ -188,4 +192,5 @@ class Diagnostics:
             "ld_angle_deg": ld_angle_deg(q, m, Vol, S, d),
             "surface_divergence": math.sqrt(max(q["div_s2"], 0.0) / S),
         }
+        row.update(surface_columns(state, moments=(m, G)))  # domains on the membrane surface
         return row

@@ -54,10 +54,15 @@ def run_on_all_ranks_and_one(cfg, folder):
 
 
 def assert_same_columns(a, b, rtol, columns=None):
-    """Every column of two diagnostics tables within rtol × max|b[k]| (floor 1e-12)."""
+    """Every column of two diagnostics tables within rtol × max|b[k]| (floor 1e-12); NaN
+    (an undefined diagnostic, e.g. ld_planarity in 2D) must be NaN in both."""
     for k in columns if columns is not None else a:
-        scale = max(np.abs(b[k]).max(), 1e-12)
-        assert np.abs(a[k] - b[k]).max() <= rtol * scale, (k, a[k], b[k])
+        nan = np.isnan(b[k])
+        assert (np.isnan(a[k]) == nan).all(), (k, a[k], b[k])
+        if nan.all():
+            continue
+        scale = max(np.abs(b[k][~nan]).max(), 1e-12)
+        assert np.abs(a[k][~nan] - b[k][~nan]).max() <= rtol * scale, (k, a[k], b[k])
 
 
 def fluid_cfg(cfg, boundary, pressure_update=None):

@@ -24,7 +24,7 @@ FAST = ["mesh.h_membrane=0.05", "mesh.h_bulk=0.25"]
 @pytest.mark.mpi
 def test_default_setup_run_writes_run_folder(shared_tmp):
     out = shared_tmp / "default"
-    cfg = config.load(overrides=FAST)
+    cfg = config.load(overrides=FAST + ["time.t_end=0"])  # the set-up-only mode
     res = run(cfg, out=out, quiet=True)
     assert (out / "config.toml").is_file() and (out / "fields.xdmf").is_file() and (out / "run.log").is_file()
     assert config.load(out / "config.toml") == cfg  # the resolved config is in the folder
