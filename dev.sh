@@ -12,7 +12,7 @@ PY=/usr/bin/python3
 
 need_apt=()
 for pkg in python3-dolfinx-real python3-dolfinx-mpc python3-gmsh python3-venv \
-           python3-h5py-mpi python3-scipy libopenblas0-serial paraview python3-paraview xvfb xauth; do
+           python3-h5py-mpi python3-scipy libopenblas0-serial paraview python3-paraview xvfb xauth chromium; do
   dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || need_apt+=("$pkg")
 done
 if [ ${#need_apt[@]} -gt 0 ]; then

@@ -41,9 +41,10 @@ class MeshConfig:
     dim: int = key(2, "space dimension", choices=(2, 3))
     half_lengths: tuple[float, ...] | None = key(None, "Ω = Π[−L_i, L_i]", gt=0, default_doc="[2, 2(, 2)]",
                                                  doc_range="dim entries")
-    h_membrane: float = key(0.025, "cell size in the band around the membrane (3D: actual edge length)", gt=0,
-                            doc_range="≤ 2 eps_phi")
-    h_bulk: float = key(0.25, "cell size far from the membrane", doc_range="≥ h_membrane")
+    h_membrane: float | None = key(None, "cell size in the band around the membrane (3D: actual edge length)", gt=0,
+                                   default_doc="0.025 (2D) / 2 eps_phi (3D)", doc_range="≤ 2 eps_phi")
+    h_bulk: float | None = key(None, "cell size far from the membrane", gt=0, default_doc="0.25 (2D) / 0.4 (3D)",
+                               doc_range="≥ h_membrane")
     band_width: float | None = key(None, "half-width of the refined band (distance to the initial membrane)",
                                    gt=0, default_doc="6 eps_phi")
     refine: str = key("band", "band: the refined shell; uniform: h_membrane everywhere", choices=("band", "uniform"))
@@ -67,7 +68,8 @@ class VesicleConfig:
         "circle", "ellipse", "sphere", "ellipsoid"), default_doc="ellipse (2D) / ellipsoid (3D)")
     radius: float = key(1.0, "radius of the circle / sphere", gt=0)
     axes: tuple[float, ...] | None = key(None, "semi-axes d1, d2(, d3) of the ellipse / ellipsoid (d1 along x before "
-                                         "rotation)", gt=0, default_doc="[1, 0.7(, 0.7)]", doc_range="dim entries")
+                                         "rotation); ignored by circle and sphere", gt=0,
+                                         default_doc="[1, 0.7(, 0.7)]", doc_range="dim entries")
     center: tuple[float, ...] | None = key(None, "center of the vesicle", default_doc="origin", doc_range="dim entries")
     angle_deg: float = key(0.0, "rotation of d1 from x toward y (2D) / z (3D), the shear plane", ge=-90, le=90)
     profile: str = key("equilibrium", "equilibrium: φ = tanh(−d/(√2ε)); paper: the paper's tanh(−d/(2√2ε))",
@@ -118,6 +120,9 @@ class InterfaceConfig:
     eps_c: float = key(0.05, "interface width ε_c of the l_o/l_d line in c", gt=0)
     delta_zeta: float = key(1e-6, "the constant added to ζ where it multiplies the unknowns of the composition step",
                             gt=0, lt=1)
+    reinit_every: float = key(0.0, "reset the profile tails of φ (|φ| > 0.9) to the equilibrium profile of its "
+                              "φ = 0 set every this much time; ∫φ, ∫ζ_φ c kept (femvesicle/reinit.py, "
+                              "docs/implicit.md); 0: never", ge=0)
 
 
 @dataclass(frozen=True)
@@ -126,7 +131,9 @@ class TimeConfig:
     (femvesicle/timestep.py, docs/coupled.md); a rejected step leaves no trace in the output."""
     dt: float | str = key(1e-3, "time step Δt, or \"auto\": chosen per step by the accuracy estimate (tol) "
                           "between dt_min and dt_max", gt=0, choices=("auto",))
-    t_end: float = key(0.0, "end time; 0 sets up the vesicle and writes its diagnostics only", ge=0)
+    t_end: float = key(0.1, "end time (the default: 100 steps of the default dt); 0 is the set-up-only mode: "
+                       "the vesicle is set up and its diagnostics and fields at t = 0 are written, no step is taken",
+                       ge=0)
     dt_min: float = key(1e-5, "with dt = \"auto\": the first and the smallest step", gt=0)
     dt_max: float = key(0.05, "with dt = \"auto\": the largest step", gt=0)
     tol: float = key(1e-3, "with dt = \"auto\": the accepted local error per step, max |φ error| and "
@@ -148,7 +155,12 @@ class OutputConfig:
     every: int = key(10, "write fields and diagnostics every this many steps (time.dt a number)", ge=1)
     interval: float = key(0.05, "with time.dt = \"auto\": write fields and diagnostics at multiples of this "
                           "time (the steps before each are evened out to land on it)", gt=0)
-    xdmf: bool = key(True, "write the fields to fields.xdmf (false: diagnostics only)")
+    xdmf: bool = key(True, "write the fields to fields.xdmf (false: diagnostics only); the series continues in "
+                     "fields_<k>.xdmf after every re-mesh and, with checkpoints, after every checkpoint (README, "
+                     "\"Long runs\")")
+    checkpoint_every: int = key(0, "write a checkpoint to checkpoints/ every this many steps, and at the end of the "
+                                "run (0: only when a signal or a solver failure stops the run); the newest two are "
+                                "kept; `femvesicle run --resume RUN_DIR` continues from the newest good one", ge=0)
 
 
 @dataclass(frozen=True)
@@ -280,9 +292,26 @@ def from_dict(d: dict[str, Any]) -> Config:
     return cfg
 
 
+#: cell sizes when mesh.h_membrane / mesh.h_bulk are not given: 2D as the paper's 2D cases; 3D sized to run
+#: here in minutes (the default ellipsoid: ~1.2e5 cells, ~2e4 P1 dofs, meshes/box.py: estimate_size)
+DEFAULT_H_MEMBRANE_2D, DEFAULT_H_BULK_2D = 0.025, 0.25
+DEFAULT_H_MEMBRANE_3D_EPS, DEFAULT_H_BULK_3D = 2.0, 0.4
+
+
 def _resolve(cfg: Config) -> Config:
     """Fill the dimension-dependent defaults so the written config is explicit."""
     m, v, dim = cfg.mesh, cfg.vesicle, cfg.mesh.dim
+    notes = []
+    if m.h_membrane is None:
+        h = DEFAULT_H_MEMBRANE_2D if dim == 2 else DEFAULT_H_MEMBRANE_3D_EPS * cfg.interface.eps_phi
+        m = dataclasses.replace(m, h_membrane=h)
+        if dim == 3:
+            notes.append(f"mesh.h_membrane = {h:g} (3D default: {DEFAULT_H_MEMBRANE_3D_EPS:g} interface.eps_phi)")
+    if m.h_bulk is None:
+        hb = DEFAULT_H_BULK_2D if dim == 2 else DEFAULT_H_BULK_3D
+        m = dataclasses.replace(m, h_bulk=hb)
+        if dim == 3:
+            notes.append(f"mesh.h_bulk = {hb:g} (3D default)")
     if m.half_lengths is None:
         m = dataclasses.replace(m, half_lengths=(2.0,) * dim)
     if m.band_width is None:
@@ -293,7 +322,16 @@ def _resolve(cfg: Config) -> Config:
         v = dataclasses.replace(v, axes=(1.0, 0.7, 0.7)[:dim])
     if v.center is None:
         v = dataclasses.replace(v, center=(0.0,) * dim)
-    return dataclasses.replace(cfg, mesh=m, vesicle=v)
+    out = dataclasses.replace(cfg, mesh=m, vesicle=v)
+    object.__setattr__(out, "_notes", tuple(notes))  # not a field: not in the TOML, not compared
+    return out
+
+
+def applied_defaults(cfg: Config) -> tuple[str, ...]:
+    """The dimension-dependent defaults :func:`_resolve` filled in when ``cfg`` was loaded (for the
+    log), e.g. ``("mesh.h_membrane = 0.1 (3D default: 2 interface.eps_phi)", ...)``; empty for a
+    config whose keys were all given (a run folder's config.toml)."""
+    return getattr(cfg, "_notes", ())
 
 
 def _check(ok: bool, msg: str) -> None:
@@ -348,7 +386,8 @@ def validate(cfg: Config) -> None:
 
     want = {"circle": 2, "ellipse": 2, "sphere": 3, "ellipsoid": 3}[v.shape]
     _check(want == dim, f"vesicle.shape = {v.shape!r} needs mesh.dim = {want}, got {dim}")
-    _check(len(v.axes) == dim, f"vesicle.axes has {len(v.axes)} entries; mesh.dim = {dim} needs {dim}")
+    if v.shape in ("ellipse", "ellipsoid"):  # a circle or sphere has no axes: vesicle.axes is ignored
+        _check(len(v.axes) == dim, f"vesicle.axes has {len(v.axes)} entries; mesh.dim = {dim} needs {dim}")
     _check(len(v.center) == dim, f"vesicle.center has {len(v.center)} entries; mesh.dim = {dim} needs {dim}")
     ext = vesicle_extent(cfg)
     margin = max(m.band_width, 4 * i.eps_phi)

@@ -7,6 +7,11 @@
 
 Each step owns its forms, matrices and KSP; a stepper is rebuilt (``make``)
 when the State is rebuilt on a new mesh.
+
+``history()`` of a stepper: the Functions beyond the State that its next step reads
+(previous-step copies, the last tentative velocity). They are restored with the State
+when an adaptive step is rejected (timestep.Snapshot) and stored in checkpoints
+(femvesicle.run); :func:`restore_history` puts them back into a rebuilt stepper.
 """
 from __future__ import annotations
 
@@ -62,6 +67,18 @@ class Coupled:
             rec += self.inextensibility.advance()  # λⁿ⁺¹ from P:∇uⁿ⁺¹
         return rec
 
+    def history(self) -> list:
+        """φⁿ of the fluid step's Pⁿ, φⁿ of the composition step, and ũ (the initial guess of
+        the next tentative-velocity solve, solver.fluid = "iterative")."""
+        return [self.fluid.phi_P, self.composition.phi_n, self.fluid.u_tilde]
+
+    def restored(self) -> None:
+        """After restore_history: ũ back into the velocity KSP's vector (its "previous" guess)."""
+        v = self.fluid.velocity
+        if v.guess == "previous":
+            v.gather()
+            v._w_to_x()
+
 
 class NoFlow:
     """Membrane relaxation with composition, u ≡ 0."""
@@ -81,6 +98,10 @@ class NoFlow:
         self.feedback.check(self.state, S_old, self.membrane.area(), dt)
         return rec + self.composition.advance(dt)   # (c, ω_c)ⁿ⁺¹ with ζ(φⁿ⁺¹), ωⁿ⁺¹
 
+    def history(self) -> list:
+        """φⁿ of the composition step."""
+        return [self.composition.phi_n]
+
 
 class FixedMembrane:
     """Phase separation on a fixed membrane (φ held, u ≡ 0)."""
@@ -93,6 +114,10 @@ class FixedMembrane:
     def advance(self, dt: float) -> Record:
         return self.composition.advance(dt)
 
+    def history(self) -> list:
+        """φⁿ of the composition step (φ is held: equal to the State's φ)."""
+        return [self.composition.composition.phi_n]
+
 
 def make(state, cfg, mode: str):
     cls = {"coupled": Coupled, "no-flow": NoFlow, "fixed-membrane": FixedMembrane}[mode]
@@ -100,3 +125,59 @@ def make(state, cfg, mode: str):
         from femvesicle.coupled import ImplicitCoupled as cls
     logger.info("stepper: %s (%s)", mode, cls.__doc__.strip().splitlines()[0])
     return cls(state, cfg)
+
+
+def history(stepper) -> list:
+    """The stepper's ``history()`` Functions ([] for a stepper without one)."""
+    return list(getattr(stepper, "history", lambda: [])())
+
+
+def restore_history(stepper, values) -> None:
+    """Put stored ``history()`` values back (``values``: Functions on the same spaces, or
+    arrays of the local dofs, in the order of ``history()``) into a freshly built stepper."""
+    funcs = history(stepper)
+    if len(values) != len(funcs):
+        raise ValueError(f"restore_history: {type(stepper).__name__} keeps {len(funcs)} history "
+                         f"fields, {len(values)} given")
+    for f, v in zip(funcs, values):
+        f.x.array[:] = getattr(getattr(v, "x", None), "array", v)
+        f.x.scatter_forward()
+    hook = getattr(stepper, "restored", None)
+    if hook is not None:
+        hook()
+
+
+def linear_systems(stepper) -> list:
+    """Every solvers.LinearSystem the stepper owns (its steps' systems, one level down)."""
+    from femvesicle.solvers import LinearSystem
+
+    found, seen = [], set()
+
+    def walk(obj, depth):
+        if id(obj) in seen or depth > 3:
+            return
+        seen.add(id(obj))
+        if isinstance(obj, LinearSystem):
+            found.append(obj)
+            return
+        if not type(obj).__module__.startswith("femvesicle"):
+            return
+        for v in vars(obj).values():
+            if isinstance(v, (list, tuple)):
+                for w in v:
+                    walk(w, depth + 1)
+            elif hasattr(v, "__dict__"):
+                walk(v, depth + 1)
+
+    walk(stepper, 0)
+    return found
+
+
+def fresh_preconditioners(stepper) -> int:
+    """Rebuild every lagged preconditioner at its next solve (solvers.PCLag.force), as a newly
+    built stepper does. Called after each checkpoint, so that a run resumed from it and the
+    unbroken run take the same steps with the same preconditioners. Returns the count."""
+    systems = linear_systems(stepper)
+    for s in systems:
+        s.lag.force()
+    return len(systems)

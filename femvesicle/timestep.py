@@ -91,6 +91,7 @@ class StepControl:
         self.energy = EnergyMonitor(state, cfg) if self.auto and p.flow != "shear" else None
         self._hist = []  # (φ, u, Δt) of the last two accepted steps, newest last
         self.accepted = self.rejected = 0
+        self._warned = False
 
     def rebuild(self, state) -> None:
         """After re-meshing: the history lives on the old mesh, so the estimate restarts."""
@@ -99,6 +100,11 @@ class StepControl:
             self.energy = EnergyMonitor(state, self.cfg)
         self._hist = []
         self.start()
+
+    def shift(self, delta_phi) -> None:
+        """φ was changed between steps by delta_phi (owned dofs; the tail reinitialization):
+        add it to the history too, so that the predictor sees the steps' own changes only."""
+        self._hist = [(phi + delta_phi, u, dt) for phi, u, dt in self._hist]
 
     def _norm(self, a) -> float:
         return self.state.comm.allreduce(float(np.abs(a).max()) if a.size else 0.0, op=MPI.MAX)
@@ -128,8 +134,13 @@ class StepControl:
         self._hist = (self._hist + [(phi.copy(), u.copy() if solved_u else None, dt)])[-2:]
 
     def start(self) -> None:
-        """The State at t = 0 is the first history entry (its u is not a solved one)."""
-        self._remember(float("nan"), solved_u=False)
+        """Start (or restart after re-meshing) the estimate: the history begins with the
+        first solved state. The initial state is not part of it: its profile, ω and u are
+        not a solution of the scheme, and the first step's change is an initial layer
+        (the stiff modes relaxing in one backward-Euler step), not a truncation error;
+        measured on shear_2d at Ca = 0.01, it alone made the second step's estimate
+        5.9 × tol at Δt = 1.5e-5."""
+        self._hist = []
 
     def attempt(self, stepper, dt: float):
         """Advance by dt; returns (Record, None) when accepted, (None, reason) when
@@ -146,8 +157,12 @@ class StepControl:
         err = None
         if reason is None:
             err = self.error(dt)
-            if err is not None and err > 1.0:
+            if err is not None and err > 1.0 and dt > self.dt_min * (1 + 1e-12):
                 reason = f"error estimate {err:.3g} × tol"
+            elif err is not None and err > 1.0 and not self._warned:
+                self._warned = True
+                log.warning("t = %.6g: error estimate %.3g × tol at dt = time.dt_min = %g; accepted (lower "
+                            "time.dt_min or raise time.tol if this persists)", self.state.t, err, dt)
             elif E0 is not None:
                 E1 = self.energy()
                 if E1 > E0 + 1e-10 * abs(E0):
@@ -157,9 +172,10 @@ class StepControl:
             self.rejected += 1
             factor = 0.5 if err is None or err <= 1.0 else max(0.2, 0.8 / math.sqrt(err))
             new = dt * factor
-            if new < self.dt_min * (1 - 1e-12):
-                raise SolverError(f"step at t = {self.state.t:.6g} rejected ({reason}) and dt = {new:.3g} "
-                                  f"would fall below time.dt_min = {self.dt_min:g}")
+            if dt <= self.dt_min * (1 + 1e-12):
+                raise SolverError(f"step at t = {self.state.t:.6g} failed at dt = time.dt_min = {self.dt_min:g} "
+                                  f"({reason})")
+            new = max(new, self.dt_min)
             log.info("step rejected at t = %.6g, dt = %.3g: %s; retrying with dt = %.3g",
                      self.state.t, dt, reason, new)
             self.dt = new
@@ -168,4 +184,62 @@ class StepControl:
         grow = 1.5 if err is None else min(1.5, max(0.2, 0.8 / math.sqrt(max(err, 1e-12))))
         self._remember(dt, solved_u=True)
         self.dt = min(self.dt_max, max(self.dt_min, dt * grow))
+        if err is not None and err <= 1.0:
+            self._warned = False
         return rec, None
+
+    # ------------------------------------------------------------ checkpoints (issue 13)
+    def state_dict(self) -> dict:
+        """What a checkpoint keeps of the controller (JSON): Δt of the next step, the counters,
+        the last u error and, per predictor-history entry, its Δt and whether it has a solved
+        u. The entries' φ and u arrays are :meth:`history_functions`."""
+        return {"auto": bool(self.auto), "dt": float(self.dt), "accepted": int(self.accepted),
+                "rejected": int(self.rejected), "last_u_error": float(self.last_u_error),
+                "warned": bool(getattr(self, "_warned", False)),
+                "hist": [{"dt": float(dt), "u": u is not None} for _, u, dt in self._hist]}
+
+    def history_functions(self) -> dict:
+        """The predictor history (owned dofs of the current partition) as Functions on the
+        State's V and Vu, named ``control_phi_<i>`` / ``control_u_<i>``: stored with the
+        checkpoint, they make the error estimate after a resume the unbroken run's, on any
+        number of ranks. Empty with a fixed Δt (no estimate)."""
+        if not self.auto:
+            return {}
+        from dolfinx import fem
+
+        s, out = self.state, {}
+        for i, (phi, u, _) in enumerate(self._hist):
+            for name, arr, V in (("phi", phi, s.V), ("u", u, s.Vu)):
+                if arr is None:
+                    continue
+                f = fem.Function(V, name=f"control_{name}_{i}")
+                f.x.array[: len(arr)] = arr
+                f.x.scatter_forward()
+                out[f.name] = f
+        return out
+
+    def load_state_dict(self, d: dict, functions: dict | None = None) -> None:
+        """Take back :meth:`state_dict` (and :meth:`history_functions`, on the current State's
+        spaces). Without the history functions (or a fixed Δt) the estimate restarts from the
+        current State as after a re-mesh: the first two steps are then accepted untested."""
+        self.dt = float(d["dt"])
+        self.accepted, self.rejected = int(d["accepted"]), int(d["rejected"])
+        self.last_u_error = float(d.get("last_u_error", float("nan")))
+        self._warned = bool(d.get("warned", False))
+        functions = functions or {}
+        hist = []
+        for i, e in enumerate(d.get("hist", [])):
+            f_phi, f_u = functions.get(f"control_phi_{i}"), functions.get(f"control_u_{i}")
+            if f_phi is None or (e["u"] and f_u is None):
+                hist = None
+                break
+            n_phi = self.state.V.dofmap.index_map.size_local
+            im = self.state.Vu.dofmap.index_map
+            hist.append((f_phi.x.array[:n_phi].copy(),
+                         f_u.x.array[: im.size_local * self.state.Vu.dofmap.index_map_bs].copy() if e["u"] else None,
+                         float(e["dt"])))
+        if hist is None or not hist:
+            self._hist = []
+            self.start()
+        else:
+            self._hist = hist

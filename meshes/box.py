@@ -31,17 +31,32 @@ rank with the same message.
 """
 from __future__ import annotations
 
+import importlib
 import logging
 import math
 import time
 
-import gmsh
 import numpy as np
 from mpi4py import MPI
 
-from dolfinx.io import gmshio
-
 from femvesicle import geometry
+
+
+class _Lazy:
+    """A module imported at its first use: ``estimate_size`` and ``size_guard`` run without gmsh
+    (0.4 s to import; and importing it sets SIGINT to SIG_DFL), so a refused run stops fast."""
+
+    def __init__(self, name: str):
+        self._name, self._module = name, None
+
+    def __getattr__(self, attr):
+        if self._module is None:
+            self._module = importlib.import_module(self._name)
+        return getattr(self._module, attr)
+
+
+gmsh = _Lazy("gmsh")
+gmshio = _Lazy("dolfinx.io.gmshio")
 
 WALL_TAGS = {"x-": 1, "x+": 2, "y-": 3, "y+": 4, "z-": 5, "z+": 6}
 DOMAIN_TAG = 1
@@ -410,3 +425,215 @@ def band_cell_size(msh, distance_fn, band_width) -> dict:
         out[f"{name}_max"] = comm.allreduce(float(e.max()) if e.size else -math.inf, op=MPI.MAX)
         out[f"{name}_mean"] = total / (n * edges.shape[1]) if n else math.nan
     return out
+
+
+# ---------------------------------------------------------------- size guard
+def estimate_size(cfg) -> dict:
+    """Expected size of :func:`mesh_from_config`'s mesh and of a coupled run on it, from the
+    configuration alone (no mesh is built; a few milliseconds).
+
+    Model.  gmsh fills the box with cells of the requested size h(x) (:func:`band_size`;
+    ``h_membrane`` everywhere for ``refine = "uniform"``), so
+
+        cells    ≈ C_d ∫_box h(x)^-d dV  +  B_d ∮_∂box h(x)^-(d-1) dS
+        vertices ≈ Cv_d ∫_box h(x)^-d dV + Bv_d ∮_∂box h(x)^-(d-1) dS
+
+    with h the size gmsh is asked for (3D sizes already divided by GMSH_3D_EDGE_RATIO).
+    The volume integral is taken over the distance r to the initial membrane: the volume
+    within r of a convex surface of area A and integrated mean curvature M is
+    A r ± M r² + (4π/3) r³ outside/inside (Steiner; 2D: P r ± π r²), clipped to the vesicle
+    and to the box; A and M of the ellipse/ellipsoid by quadrature.  The box-boundary
+    integral is sampled on a grid of each face.  The constants were fitted by least squares
+    (relative error) to 22 gmsh meshes from mesh_from_config (2D and 3D, band and uniform,
+    2k-630k cells): cells within -2.8..+4.8% (2D) and -1.6..+2.3% (3D) of the fitted meshes,
+    -5.7..+3.7% on 7 meshes not used in the fit (rotated ellipse/ellipsoid, other boxes,
+    walls_periodic).  The sphere case of the 2D defaults in 3D (h_membrane 0.025): 5.96M
+    cells (measured: 5.9M).
+    Edges (P2 dofs = vertices + edges) from Euler's relation: 2D E ≈ V + F, 3D E ≈ V + T
+    (interior-dominated meshes).
+
+    Memory (``memory_bytes``, ``memory_model``): peak resident size of a coupled step in one
+    process, fitted to measured 2-step runs (see the code); ``mesh_build_bytes`` and
+    ``mesh_build_seconds``: the gmsh build (rank 0) per cell.  Beyond the fitted range
+    (3D: up to 127k cells, 11 GB) these are extrapolations, good to an order of magnitude:
+    use them to refuse a run, not to size a queue request to the last GB.  Several ranks
+    need somewhat more in total (each rank's own Python/PETSc, ghost layers).
+
+    Returns a dict: cells, vertices, edges, dofs_P1, dofs_P2, dofs_P2_vector, dofs_V (the
+    phase-field space of mesh.degree), memory_bytes, mesh_build_bytes, mesh_build_seconds
+    and the model's terms (volume_term, boundary_term, band_area, ...).
+    """
+    m, v = cfg.mesh, cfg.vesicle
+    dim = int(m.dim)
+    L = np.asarray(m.half_lengths, dtype=float)
+    scale = 1.0 / GMSH_3D_EDGE_RATIO if dim == 3 else 1.0
+    h_m, h_b = scale * float(m.h_membrane), scale * float(m.h_bulk)
+    band = float(m.band_width)
+    ramp = TRANSITION_CELLS * float(m.h_bulk)
+    box_volume = float(np.prod(2 * L))
+    # fitted constants (see the docstring): cells and vertices per ∫h^-d dV and per ∮h^-(d-1) dS
+    C_cells = {2: 2.4063, 3: 4.5072}[dim]
+    B_cells = {2: 0.3729, 3: 0.5716}[dim]
+    C_verts = {2: 1.2032, 3: 0.7179}[dim]
+    B_verts = {2: 0.7100, 3: 0.7350}[dim]
+
+    # ---- the membrane: area (perimeter) A, integrated mean curvature M, enclosed volume
+    a = np.sort(np.asarray(geometry.semi_axes(v, dim), dtype=float))[::-1]
+    if dim == 2:
+        t = np.linspace(0.0, 2 * np.pi, 2049)[:-1]
+        area = float(np.mean(np.hypot(a[0] * np.sin(t), a[1] * np.cos(t))) * 2 * np.pi)
+        curv, enclosed, euler = 2 * np.pi, float(np.pi * a[0] * a[1]), np.pi  # ∫κ ds; π r² term
+    else:
+        mu, w = np.polynomial.legendre.leggauss(96)  # mu = cos(theta)
+        ph = np.linspace(0.0, 2 * np.pi, 193)[:-1]
+        MU, PH = np.meshgrid(mu, ph, indexing="ij")
+        S = np.sqrt(1 - MU**2)
+        x, y, z = a[0] * S * np.cos(PH), a[1] * S * np.sin(PH), a[2] * MU
+        # dA = |r_theta x r_phi| dtheta dphi = abc sqrt(x²/a⁴ + y²/b⁴ + z²/c⁴) dmu dphi
+        g = np.sqrt(x**2 / a[0]**4 + y**2 / a[1]**4 + z**2 / a[2]**4)
+        dA = a.prod() * g * w[:, None] * (2 * np.pi / len(ph))
+        H = (a[0]**2 + a[1]**2 + a[2]**2 - x**2 - y**2 - z**2) / (2 * a.prod()**2 * g**3)
+        area, curv = float(dA.sum()), float((H * dA).sum())
+        enclosed, euler = float(4 / 3 * np.pi * a.prod()), 4 / 3 * np.pi
+
+    def size(r):
+        """Requested size at distance r (arrays)."""
+        s = np.clip((r - band) / ramp, 0.0, 1.0)
+        return h_m + s * (h_b - h_m)
+
+    # ---- volume term ∫ h^-d dV over the distance shells
+    if m.refine == "uniform":
+        vol_term = box_volume * h_m**-dim
+    else:
+        r = np.linspace(0.0, band + ramp, 4001)
+        if dim == 2:
+            v_out = area * r + euler * r**2
+            v_in = area * r - euler * r**2
+        else:
+            v_out = area * r + curv * r**2 + euler * r**3
+            v_in = area * r - curv * r**2 + euler * r**3
+        v_in = np.minimum(np.maximum.accumulate(v_in), enclosed)
+        v_out = np.minimum(v_out, box_volume - enclosed)
+        shell = v_in + v_out
+        mid = 0.5 * (r[1:] + r[:-1])
+        vol_term = float(np.sum(np.diff(shell) * size(mid) ** -dim))
+        vol_term += max(box_volume - shell[-1], 0.0) * h_b**-dim
+
+    # ---- boundary term ∮ h^-(d-1) dS on the box faces
+    n_face = 64 if dim == 3 else 512
+    bnd_term = 0.0
+    for ax in range(dim):
+        others = [k for k in range(dim) if k != ax]
+        grids = [(np.arange(n_face) + 0.5) / n_face * 2 * L[k] - L[k] for k in others]
+        pts = np.meshgrid(*grids, indexing="ij")
+        cell_area = float(np.prod([2 * L[k] / n_face for k in others]))
+        for sgn in (-1.0, 1.0):
+            X = np.zeros((3, pts[0].size))
+            X[ax] = sgn * L[ax]
+            for k, p in zip(others, pts):
+                X[k] = p.ravel()
+            if m.refine == "uniform":
+                hs = np.full(X.shape[1], h_m)
+            else:
+                d = np.abs(geometry.signed_distance(X, v, dim, cutoff=band + ramp))
+                hs = size(d)
+            bnd_term += float(np.sum(hs ** -(dim - 1)) * cell_area)
+
+    cells = C_cells * vol_term + B_cells * bnd_term
+    verts = C_verts * vol_term + B_verts * bnd_term
+    edges = verts + cells  # Euler: 2D E = V + F - 1, 3D E ≈ V + T (faces ≈ 2 T)
+    p2 = verts + edges
+    out = {"cells": int(round(cells)), "vertices": int(round(verts)), "edges": int(round(edges)),
+           "dofs_P1": int(round(verts)), "dofs_P2": int(round(p2)), "dofs_P2_vector": int(round(dim * p2))}
+    out["dofs_V"] = out["dofs_P2"] if int(m.degree) == 2 else out["dofs_P1"]
+
+    # ---- memory: peak RSS of a coupled step on one process (physics.flow = "shear", default
+    # solvers: MUMPS LU for the 3-field membrane and 2-field composition steps, BoomerAMG for u*),
+    # fitted on 2-step runs: 2D 17k-116k cells (P1, P2; ±1.1%), 3D 13k-127k cells (P1, P2; ±3%).
+    # The LU fill grows like N (2D, measured) or N^(4/3) (3D nested dissection), N = 3 dofs_V.
+    n_lu = 3.0 * out["dofs_V"]
+    if dim == 2:
+        mem = 1.5e8 + 3402.0 * cells + 7224.0 * n_lu
+        out["memory_model"] = "150 MB + 3.4 kB * cells + 7.2 kB * (3 dofs_V)"
+    else:
+        mem = 1.5e8 + 13826.0 * cells + 909.0 * n_lu ** (4.0 / 3.0)
+        out["memory_model"] = "150 MB + 13.8 kB * cells + 909 B * (3 dofs_V)^(4/3)"
+    out["memory_bytes"] = int(mem)
+    # gmsh build on rank 0 (peak RSS of mesh_from_config, serial; 2D ±1%, 3D ±4% up to 630k cells)
+    out["mesh_build_bytes"] = int({2: 1.45e8 + 1036.0 * cells, 3: 1.59e8 + 736.0 * cells}[dim])
+    out["mesh_build_seconds"] = float({2: 6.9e-5, 3: 8.1e-5}[dim] * cells)  # ±50%: a noisy shared machine
+    out.update({"volume_term": vol_term, "boundary_term": bnd_term, "membrane_area": area,
+                "membrane_mean_curvature_integral": curv, "box_volume": box_volume})
+    return out
+
+
+# ---------------------------------------------------------------- the guard before building
+#: environment variable that replaces /proc/meminfo's MemAvailable (bytes; suffixes k, M, G, T allowed)
+MEMORY_ENV = "FEMVESICLE_MEMORY_AVAILABLE"
+#: the keys that set the mesh size, named in the refusal
+SIZE_KEYS = ("mesh.dim", "mesh.h_membrane", "mesh.h_bulk", "mesh.band_width", "mesh.refine")
+
+
+class MeshTooLarge(MeshError):
+    """The estimated mesh and run do not fit the memory available (:func:`size_guard`)."""
+
+
+def _parse_bytes(text: str) -> int:
+    t = text.strip().upper().removesuffix("B")
+    mult = {"K": 2**10, "M": 2**20, "G": 2**30, "T": 2**40}.get(t[-1:], 1)
+    return int(float(t[:-1] if mult > 1 else t) * mult)
+
+
+def available_memory() -> tuple[int | None, str]:
+    """(bytes, source): $FEMVESICLE_MEMORY_AVAILABLE if set, else MemAvailable of /proc/meminfo;
+    (None, why) when neither can be read."""
+    import os
+
+    env = os.environ.get(MEMORY_ENV)
+    if env:
+        try:
+            return _parse_bytes(env), f"${MEMORY_ENV}"
+        except ValueError:
+            raise MeshError(f"${MEMORY_ENV} = {env!r} is not a number of bytes (e.g. 8G)") from None
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024, "MemAvailable in /proc/meminfo"
+    except OSError as e:
+        return None, f"/proc/meminfo unreadable ({e.strerror or e})"
+    return None, "no MemAvailable in /proc/meminfo"
+
+
+def _gb(n: float) -> str:
+    return f"{n / 1e9:.3g} GB"
+
+
+def estimate_line(est: dict) -> str:
+    """'estimate: N cells, M P1 dofs, about X GB' (the line `femvesicle config` prints)."""
+    return (f"estimate: {est['cells']} cells, {est['dofs_P1']} P1 dofs, about {_gb(est['memory_bytes'])} "
+            f"(a coupled step on one process; gmsh build {_gb(est['mesh_build_bytes'])}, "
+            f"~{est['mesh_build_seconds']:.2g} s)")
+
+
+def size_guard(cfg, comm=MPI.COMM_WORLD, force: bool = False) -> dict:
+    """Refuse a mesh that would not fit: :func:`estimate_size` (milliseconds, nothing built or
+    written) against the memory available (rank 0 reads it, every rank gets the same verdict).
+    Raises :class:`MeshTooLarge` naming the size keys and the estimate when the larger of the
+    run's and the gmsh build's memory exceeds it, unless ``force``. Returns the estimate, with
+    ``available_bytes`` and ``available_source``."""
+    est = estimate_size(cfg)
+    avail, source = comm.bcast(available_memory() if comm.rank == 0 else None, root=0)
+    est["available_bytes"], est["available_source"] = avail, source
+    need = max(est["memory_bytes"], est["mesh_build_bytes"])
+    if avail is not None and need > avail and not force:
+        m = cfg.mesh
+        val = {k: getattr(m, k.split(".")[1]) for k in SIZE_KEYS}
+        keys = ", ".join(f"{k} = {v:.6g}" if isinstance(v, float) else f"{k} = {v!r}" for k, v in val.items())
+        raise MeshTooLarge(
+            f"mesh too large for this machine: {keys} give about {est['cells']} cells "
+            f"({est['dofs_P1']} P1 dofs) and need about {_gb(need)} (a coupled step on one process; the gmsh "
+            f"build alone {_gb(est['mesh_build_bytes'])} and ~{est['mesh_build_seconds']:.2g} s), more than the "
+            f"{_gb(avail)} available ({source}); raise mesh.h_membrane or mesh.h_bulk, narrow mesh.band_width, "
+            f"or pass --force (run(..., force=True)) to build it anyway")
+    return est

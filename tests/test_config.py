@@ -19,6 +19,54 @@ def test_dimension_dependent_defaults():
     cfg = config.load(overrides=["mesh.dim=3"])
     assert cfg.vesicle.shape == "ellipsoid" and cfg.vesicle.axes == (1.0, 0.7, 0.7)
     assert cfg.mesh.half_lengths == (2.0, 2.0, 2.0) and cfg.vesicle.center == (0.0, 0.0, 0.0)
+    # 3D-sized cells unless given (2 eps_phi, the coarsest allowed; h_bulk 0.4), stated for the log
+    assert (cfg.mesh.h_membrane, cfg.mesh.h_bulk) == (0.1, 0.4)
+    assert config.applied_defaults(cfg) == ("mesh.h_membrane = 0.1 (3D default: 2 interface.eps_phi)",
+                                            "mesh.h_bulk = 0.4 (3D default)")
+    c2 = config.load(overrides=["mesh.dim=3", "interface.eps_phi=0.08", "mesh.h_bulk=0.5"])
+    assert (c2.mesh.h_membrane, c2.mesh.h_bulk) == (0.16, 0.5) and len(config.applied_defaults(c2)) == 1
+    two = config.load()
+    assert (two.mesh.h_membrane, two.mesh.h_bulk) == (0.025, 0.25) and config.applied_defaults(two) == ()
+    # the resolved file gives every key: no defaults are applied when it is loaded again
+    assert config.applied_defaults(config.from_dict(cfg.to_dict())) == ()
+    assert config.from_dict(cfg.to_dict()) == cfg
+
+
+def test_sphere_and_circle_ignore_axes():
+    """A sphere has no axes to give: vesicle.axes of the wrong length (the built-in default
+    run's 2D file with --set mesh.dim=3) is ignored, not an error."""
+    cfg = config.load(config.DEFAULT_RUN, ["mesh.dim=3", "vesicle.shape=sphere"])
+    assert cfg.vesicle.shape == "sphere" and cfg.mesh.dim == 3 and cfg.mesh.h_membrane == 0.1
+    cfg = config.load(overrides=["mesh.dim=3", "vesicle.shape=sphere", "vesicle.axes=[1.0, 0.7]"])
+    assert config.vesicle_extent(cfg) == (1.0, 1.0, 1.0)
+    config.load(overrides=["vesicle.shape=circle", "vesicle.axes=[3.0, 2.0, 1.0]"])
+    with pytest.raises(ConfigError, match="vesicle.axes has 2 entries; mesh.dim = 3 needs 3"):
+        config.load(overrides=["mesh.dim=3", "vesicle.axes=[1.0, 0.7]"])  # an ellipsoid needs them
+
+
+def test_t_end_default_runs_and_setup_only_is_explicit():
+    from femvesicle.run import run_mode
+
+    assert config.load().time.t_end == 0.1 and run_mode(config.load()) == "no-flow"
+    assert run_mode(config.load(overrides=["time.t_end=0"])) == "setup"
+    assert config.load(config.DEFAULT_RUN).time.t_end == 0.5
+
+
+def test_checkpoint_key_and_config_estimate_line(capsys):
+    from femvesicle.cli import main
+
+    assert config.load().output.checkpoint_every == 0
+    assert config.load(overrides=["output.checkpoint_every=50"]).output.checkpoint_every == 50
+    with pytest.raises(ConfigError, match="output.checkpoint_every"):
+        config.load(overrides=["output.checkpoint_every=-1"])
+    assert main(["config", "--set", "mesh.dim=3", "--set", "vesicle.shape=sphere"]) == 0
+    out = capsys.readouterr().out
+    import re
+    import tomllib
+
+    m = re.search(r"^# estimate: (\d+) cells, (\d+) P1 dofs, about ([\d.]+) GB", out, flags=re.M)
+    assert m and 1e5 < int(m.group(1)) < 3e5 and int(m.group(2)) > 1e4, out
+    assert tomllib.loads(out)["mesh"]["h_membrane"] == 0.1  # the output is still TOML
 
 
 def test_overrides_and_roundtrip(tmp_path):
