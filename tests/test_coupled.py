@@ -169,3 +169,21 @@ def test_auto_dt_rows_on_output_times(tmp_path):
     assert np.array_equal(d["t"], [0.0, 0.04, 0.08, 0.12])
     assert np.abs(d["area"] / d["area"][0] - 1).max() < 2e-5
     assert res.state.step < 60  # Δt grew: ~0.12/60 would be 2e-3
+
+
+@pytest.mark.parametrize("dim, degree", [(2, 2), (3, 1)])
+def test_coupled_step_p2_and_3d(dim, degree):
+    """P2 phase fields (2D) and a small 3D shear box (walls_periodic): Newton converges, the
+    area is held and ∫φ conserved."""
+    over = COARSE + ["mesh.degree=2", "mesh.h_membrane=0.2"] if dim == 2 else [
+        "mesh.dim=3", "mesh.half_lengths=[1.0, 1.0, 1.0]", "vesicle.axes=[0.6, 0.45, 0.45]",
+        "mesh.h_membrane=0.25", "mesh.h_bulk=0.5", "interface.eps_phi=0.125", "interface.eps_c=0.125",
+        "mesh.band_width=0.25", "solver.coupling='implicit'", "solver.coupled='direct'"]
+    cfg, st, _ = setup(over + ["physics.flow='shear'", "physics.boundary='walls_periodic'"])
+    step = ImplicitCoupled(st, cfg)
+    phi0 = integral(st, st.phi)
+    step.advance(0.02)
+    assert step.newton_its < cfg.solver.newton_max
+    assert abs(step.area() / st.S0 - 1) < 1e-8
+    assert abs(integral(st, st.phi) - phi0) <= 1e-9 * abs(phi0)
+    step.destroy()
