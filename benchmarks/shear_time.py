@@ -15,7 +15,9 @@ force stable at Ca = 0.05); the implicit one with ``time.dt = "auto"`` (default
 tol). Each run starts at t = 0; the seconds and steps are counted over the window
 [T0, T1] of simulated time (default [0.2, 0.6]: after the start-up, where Δt of
 the implicit scheme has grown), so set-up, JIT and the first factorizations are
-not in the numbers. One process per run, serially, on whatever else the machine is
+not in the numbers. The split scheme's Δt is fixed, so its steps per shear time are
+exactly 1/Δt: it is timed over ``--split-steps`` steps after 10 warm-up steps
+(a full window at Δt = 5·10⁻⁵ would be 12,000 steps). One process per run, serially, on whatever else the machine is
 doing: compare the two schemes of one case, run in one invocation.
 """
 from __future__ import annotations
@@ -42,8 +44,10 @@ CASES = {
 SPLIT_DT = {"2d-ca36": 4e-4, "2d-ca0.05": 5e-5, "3d-small": 1e-3}
 
 
-def measure(case: str, scheme: str, window: tuple[float, float]) -> dict:
+def measure(case: str, scheme: str, window: tuple[float, float], split_steps: int = 100) -> dict:
     path, over = CASES[case]
+    if scheme == "split":  # fixed Δt: the cost per step is all there is to measure
+        window = (10 * SPLIT_DT[case], (10 + split_steps) * SPLIT_DT[case])
     over = over + ["physics.flow='shear'", f"time.t_end={window[1]}"]
     if scheme == "implicit":
         over += ["solver.coupling='implicit'", "time.dt='auto'"]
@@ -66,7 +70,7 @@ def measure(case: str, scheme: str, window: tuple[float, float]) -> dict:
         if reason is None:
             t += dt
             state.t = t
-        if t > window[0]:
+        if t > window[0] + 0.5 * dt:  # steps ending after the window starts
             seconds += elapsed
             steps += reason is None
             rejected += reason is not None
@@ -82,12 +86,13 @@ def main():
     ap.add_argument("--cases", nargs="+", default=["2d-ca36", "2d-ca0.05"], choices=list(CASES))
     ap.add_argument("--schemes", nargs="+", default=["split", "implicit"], choices=["split", "implicit"])
     ap.add_argument("--window", nargs=2, type=float, default=[0.2, 0.6])
+    ap.add_argument("--split-steps", type=int, default=100)
     ap.add_argument("--json")
     a = ap.parse_args()
     out = []
     for case in a.cases:
         for scheme in a.schemes:
-            r = measure(case, scheme, tuple(a.window))
+            r = measure(case, scheme, tuple(a.window), a.split_steps)
             out.append(r)
             if MPI.COMM_WORLD.rank == 0:
                 print(f"{case:10s} {scheme:8s} {r['seconds_per_shear_time']:9.1f} s per shear time, "

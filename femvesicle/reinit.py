@@ -19,8 +19,11 @@ membrane and leaves the membrane itself alone:
 with d the distance to the φ = 0 crossings (adapt.MembraneDistance), s = sign(φ),
 (φ₁, φ₂) = (0.9, 0.97): the core |φ| < 0.9, where the membrane and its curvature are,
 is untouched. ∫φ and ∫ζ_φ c are then restored exactly (transfer.restore_conservation,
-a correction in the membrane layer), as after a re-mesh. It removes tail energy, so the
-free energy does not increase by it.
+a correction in the membrane layer), as after a re-mesh: what a streak took out of the
+vesicle goes back into its membrane layer. The free energy is not guaranteed to fall: on
+an equilibrium profile (coarse 2D ellipse, ε = 0.1) one reset moved φ by ≤ 1.9·10⁻³ and
+the surface energy ∫ζ_φ by +4.5·10⁻⁵ relative (the discrete φ = 0 set's distance is not
+the analytic one); the energy law of docs/implicit.md holds between resets.
 """
 from __future__ import annotations
 

@@ -1,0 +1,68 @@
+"""The tail reinitialization of φ (interface.reinit_every, femvesicle/reinit.py)."""
+import numpy as np
+import pytest
+import ufl
+from dolfinx import fem
+from mpi4py import MPI
+
+from femvesicle.forms import energy as E
+from femvesicle.reinit import PHI_CORE, reinitialize_tails
+from femvesicle.run import run
+from femvesicle import config
+from femvesicle.transfer import conserved
+
+from helpers import setup
+
+COMM = MPI.COMM_WORLD
+COARSE = ["mesh.h_membrane=0.1", "mesh.h_bulk=0.25", "interface.eps_phi=0.1", "interface.eps_c=0.1"]
+
+
+def tail_energy(st, eps) -> float:
+    """The double-well part ∫f(φ)/ε: zero where φ = ±1, raised by lifted tails."""
+    form = fem.form(E.f(st.phi) / eps * ufl.dx(domain=st.mesh))
+    return COMM.allreduce(fem.assemble_scalar(form), op=MPI.SUM)
+
+
+@pytest.mark.mpi
+def test_reset_restores_lifted_tails_and_keeps_the_conserved_integrals():
+    """A streak of lifted tails (φ = −0.975 instead of ≈ −1 over a region outside the
+    vesicle, as the flow draws them out) is reset to the equilibrium profile: the streak's
+    φ returns to the initial profile's (itself tanh(−d/(√2ε))), ∫φ and ∫ζ_φ c are as
+    before the reset to 1e-12 (the streak's ∫φ goes back into the membrane layer), and the
+    membrane core moves only by that conservation correction."""
+    cfg, st, _ = setup(COARSE)
+    eps = cfg.interface.eps_phi
+    f = st.phi.x.array
+    X = st.V.tabulate_dof_coordinates()
+    clean = f.copy()
+    E_clean = tail_energy(st, eps)
+    streak = (X[:, 0] > 1.3) & (np.abs(X[:, 1]) < 0.3) & (f < -0.99)
+    assert COMM.allreduce(int(streak.sum())) > 10
+    f[streak] = -0.975
+    st.phi.x.scatter_forward()
+    E_lifted = tail_energy(st, eps)
+    assert E_lifted - E_clean > 1e-3  # the test can fail: the streak is visible
+    before = conserved(st, eps)
+    res = reinitialize_tails(st, cfg)
+    after = conserved(st, eps)
+    for k in ("int_phi", "int_zeta_c"):
+        assert abs(after[k] - before[k]) <= 1e-12 * max(abs(before[k]), 1.0), (k, before[k], after[k])
+    assert np.abs(st.phi.x.array[streak] - clean[streak]).max(initial=0.0) < 1e-3
+    core = np.abs(clean) < PHI_CORE - 0.05
+    # only the conservation correction (α(1 − φ̂²), small) moves the core
+    assert np.abs(st.phi.x.array[core] - clean[core]).max(initial=0.0) < 0.02
+    assert res["max_change"] > 0.02
+
+
+@pytest.mark.mpi
+def test_run_loop_resets_on_multiples_of_reinit_every(shared_tmp):
+    """interface.reinit_every = 0.02 with Δt = 0.01 to t = 0.06: resets at t = 0.02, 0.04, 0.06,
+    logged; ∫φ conserved over the run as without resets."""
+    cfg = config.load(overrides=COARSE + ["interface.reinit_every=0.02", "time.dt=0.01", "time.t_end=0.06",
+                                          "output.every=2"])
+    res = run(cfg, out=shared_tmp / "r", quiet=True)
+    log = (shared_tmp / "r" / "run.log").read_text()
+    assert [ln.split("reinit at t = ")[1].split(":")[0] for ln in log.splitlines() if "reinit at" in ln] == \
+        ["0.02", "0.04", "0.06"]
+    vol = [r["volume"] for r in res.rows]
+    assert max(abs(v - vol[0]) for v in vol) <= 1e-10 * vol[0]
