@@ -69,7 +69,7 @@ def measure(case: str, scheme: str, window: tuple[float, float], split_steps: in
         elapsed = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
         if reason is None:
             t += dt
-            state.t = t
+            state.t, state.step = t, state.step + 1
         if t > window[0] + 0.5 * dt:  # steps ending after the window starts
             seconds += elapsed
             steps += reason is None

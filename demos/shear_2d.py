@@ -3,8 +3,9 @@
     python demos/shear_2d.py [--config configs/shear_2d.toml] [--out runs/shear_2d] [--set k=v ...]
     CI=1 python demos/shear_2d.py      # a few steps only
 
-Runs the coupled scheme and plots θ(t) and the energies to PNG beside the run's
-diagnostics.csv and fields.xdmf.
+Runs the implicit coupled step with Δt = auto (configs/shear_2d.toml, docs/implicit.md),
+plots θ(t) and the energies to PNG beside the run's diagnostics.csv and fields.xdmf,
+and ends by writing the run's HTML report (femvesicle.report) and printing its path.
 """
 from __future__ import annotations
 
@@ -50,12 +51,15 @@ def main() -> None:
     args = ap.parse_args()
     over = list(args.overrides)
     if "CI" in os.environ:
-        over += ["time.t_end=0.008", "output.every=5"]
+        over += ["time.t_end=0.05", "output.interval=0.01"]
     cfg = config.load(args.config, over)
     res = run(cfg, out=args.out, overwrite=True)
     if MPI.COMM_WORLD.rank == 0:
         plot(res.out / "diagnostics.csv", res.out / "theta_energies.png")
         print(f"wrote {res.out / 'theta_energies.png'}")
+        from femvesicle.report import write_report
+
+        print(f"report: {write_report(res.out)}")
 
 
 if __name__ == "__main__":

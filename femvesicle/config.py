@@ -185,7 +185,8 @@ class SolverConfig:
                        "refactored when GMRES needs many iterations) or direct (MUMPS LU every step)",
                        choices=("iterative", "direct"))
     newton_max: int = key(10, "coupling = implicit: Newton iterations per step at most; not converged by then "
-                          "is a solver failure (1: one linearized step, accepted as it is)", ge=1)
+                          "is a solver failure (1: one linearized step, accepted as it is); the first step of a run, "
+                          "from the initial state, may take 3 times as many", ge=1)
     newton_tol: float = key(1e-6, "coupling = implicit: Newton stops when max |δφ| of an iteration is below this",
                             gt=0)
     area: str = key("multiplier", "coupling = implicit: multiplier (a global tension solved in the step holds "

@@ -6,6 +6,11 @@
                             until max |δφ| ≤ solver.newton_tol
     (c, ω_c)ⁿ⁺¹             CompositionStep, advected by uⁿ⁺¹, with ζ(φⁿ⁺¹), ωⁿ⁺¹
 
+The first step of a run may take 3 × newton_max iterations: it starts from the
+analytic profile, not from a solution of the scheme, and the area multiplier swings
+there (ε = 0.05, h = ε/2: τ_S 0 → −276 → −208 → … → −133.5, 16 iterations at
+Δt = 10⁻⁵, linear convergence until the last three); later steps take 3–5.
+
 The coupling terms cancel in the discrete energy law of the converged step
 (forms/coupled.py, docs/coupled.md), so Δt is set by accuracy (``time.dt =
 "auto"``, femvesicle.timestep), not by the explicit capillary and bending limits of
@@ -61,6 +66,8 @@ from femvesicle.solvers import DIRECT, LinearSystem, Projector, Record, SolverEr
 log = logging.getLogger("femvesicle")
 
 ITERATIVE = lagged_lu(rtol=1e-10, atol=1e-14)
+#: the first step of a run (from the initial state) may take this many times solver.newton_max
+INITIAL_LAYER_NEWTON = 3
 PREFIX = "coupled_"
 
 
@@ -179,18 +186,22 @@ class ImplicitCoupled:
         phi_map = sys._maps[forms.FIELDS.index("phi")]
         tau_S = self.tau_S
         rec = Record()
-        for k in range(self.newton_max):
+        # the first step of a run starts from the analytic profile, not a solution of the
+        # scheme: an initial layer, where τ_S swings far from 0 (docs/implicit.md)
+        n_max = INITIAL_LAYER_NEWTON * self.newton_max if s.step == 0 and self.newton_max > 1 else self.newton_max
+        for k in range(n_max):
             self.tau.value = tau_pen + tau_S
             rec = rec + self._newton_step()
             if self.multiplier:
                 tau_S += self._d_tau
             change = s.comm.allreduce(float(np.abs(sys.w.x.array[phi_map]).max()), op=MPI.MAX)
             self.w.x.array[:] += sys.w.x.array
+            log.debug("coupled Newton %d: max |dphi| %.3e, tau_S %.6g", k + 1, change, tau_S)
             if change <= self.newton_tol:
                 break
         else:
             if self.newton_max > 1:
-                raise SolverError(f"coupled step: Newton did not converge in {self.newton_max} iterations "
+                raise SolverError(f"coupled step: Newton did not converge in {n_max} iterations "
                                   f"(last change of phi {change:.3g} > solver.newton_tol = {self.newton_tol:g}) "
                                   f"at t = {s.t:.6g}, dt = {dt:g}; reduce time.dt")
         self.newton_its, self.tau_S = k + 1, tau_S

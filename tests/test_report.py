@@ -74,7 +74,8 @@ def run2d(tmp_path_factory):
     from femvesicle.run import run
 
     cfg = config.load(ROOT / "configs" / "shear_2d.toml",
-                      ["time.t_end=0.05", "output.every=10", "output.checkpoint_every=25"])
+                      ["solver.coupling='split'", "time.dt=0.001", "time.t_end=0.05", "output.every=10",
+                       "output.checkpoint_every=25"])
     out = tmp_path_factory.mktemp("report") / "shear"
     run(cfg, out=out, quiet=True)
     return out

@@ -28,6 +28,8 @@ serial = pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="starts subprocesses
 #: the 2×2 sweep of the brief: 30 steps of the coarse 2D shear case per point
 SWEEP_2X2 = f"""base = "{SHEAR}"
 [set]
+"solver.coupling" = "split"
+"time.dt" = 0.001
 "time.t_end" = 0.03
 "output.every" = 5
 [grid]
@@ -366,6 +368,8 @@ def test_point_under_mpirun(tmp_path):
     """--mpi 2: the point runs under mpirun -n 2 --oversubscribe (and --allow-run-as-root as root)."""
     s = write(tmp_path / "s.toml", f"""base = "{SHEAR}"
 [set]
+"solver.coupling" = "split"
+"time.dt" = 0.001
 "time.t_end" = 0.005
 "output.every" = 5
 "output.xdmf" = false
