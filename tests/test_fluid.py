@@ -165,7 +165,7 @@ def transient_mms(n, kind, dts, T=0.4, Re=1.0, pressure_update="incremental"):
 def test_boundary_kinds_and_describe():
     msh, ft = tagged_box(4)
     st = fluid_only_state(msh, ft)
-    with pytest.raises(BoundaryError, match="walls_periodic, box_shear"):
+    with pytest.raises(BoundaryError, match="must be one of box_shear, walls_periodic"):
         fluid_boundary("periodic", st.V, st.Vu, ft, 1.0)
     for kind in KINDS:
         fb = fluid_boundary(kind, st.V, st.Vu, ft, 2.0)

@@ -116,6 +116,8 @@ def test_points_names_and_overrides(tmp_path):
     s = write(tmp_path / "s.toml", f"""base = "{SHEAR}"
 [set]
 time.t_end = 0.2                    # unquoted dotted keys work too
+time.dt = 0.001                     # fixed Δt: 200 steps (the base has "auto")
+output.every = 50
 [[point]]
 "physics.Ca" = 0.03
 "solver.coupling" = "implicit"
@@ -129,7 +131,7 @@ time.t_end = 0.2                    # unquoted dotted keys work too
     a, b = swp.points
     assert (a.name, b.name) == ("Ca=0.03,coupling=implicit", "Ca=1e-05,axes=1x0.565,kappa_B=0.65")
     assert a.cfg.time.t_end == 0.2 and a.cfg.solver.coupling == "implicit" and b.cfg.vesicle.axes == (1.0, 0.565)
-    assert b.value("solver.coupling") == "split" and a.value("physics.kappa_B") == 1.0  # the base's values
+    assert b.value("solver.coupling") == "implicit" and a.value("physics.kappa_B") == 1.0  # the base's values
     # output.checkpoint_every: ~20 checkpoints per run on output steps (200 steps, every 50: 50)
     assert a.cfg.output.checkpoint_every == 50 and "output.checkpoint_every=50" in a.overrides
     assert "set by the sweep" in swp.checkpoint_note
