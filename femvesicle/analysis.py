@@ -108,3 +108,19 @@ def tank_treading(d: dict, t_from: float) -> dict:
 
 __all__ = ["SteadyAngle", "steady_angle", "rotation_rate", "material_rate", "tank_treading",
            "unwrap_deg"]
+
+
+def hysteresis_flips(t, s, h):
+    """Times where s crosses +h upward after having been below −h, or −h downward after
+    +h (hysteresis h): a noisy signal does not count as an oscillation."""
+    state, out = 0, []
+    for ti, si in zip(t, s):
+        if si > h and state <= 0:
+            if state < 0:
+                out.append(ti)
+            state = 1
+        elif si < -h and state >= 0:
+            if state > 0:
+                out.append(ti)
+            state = -1
+    return np.array(out)

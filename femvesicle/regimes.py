@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from femvesicle.analysis import RING_ORIENTATION, material_rate, read_csv, unwrap_axis_deg, unwrap_deg
+from femvesicle.analysis import RING_ORIENTATION, hysteresis_flips, material_rate, read_csv, unwrap_axis_deg, unwrap_deg
 
 REGIMES = {
     "I": "lateral ring banding", "II": "lateral broken-ring banding",
@@ -127,22 +127,6 @@ def _debounce(on: np.ndarray, k: int) -> np.ndarray:
     return x
 
 
-def _flips(t, s, h):
-    """Times where s crosses +h upward after having been below −h, or −h downward after
-    +h (hysteresis h): a noisy signal does not count as an oscillation."""
-    state, out = 0, []
-    for ti, si in zip(t, s):
-        if si > h and state <= 0:
-            if state < 0:
-                out.append(ti)
-            state = 1
-        elif si < -h and state >= 0:
-            if state > 0:
-                out.append(ti)
-            state = -1
-    return np.array(out)
-
-
 def _score(*margins) -> float:
     """0.5 + 0.5 × the smallest normalised margin (each clipped to [0, 1])."""
     m = min(max(0.0, min(1.0, x)) for x in margins) if margins else 1.0
@@ -187,7 +171,7 @@ def _motion(t, th, ts, tw, sense, T: Thresholds) -> _Motion:
     s = thu - np.polyval(fit, t)
     A = float(np.diff(np.percentile(s[win], [2.5, 97.5]))[0] / 2)
     noise = float(np.std(np.diff(s[span], 2)) / math.sqrt(6))  # white noise: var(Δ²s) = 6σ²
-    fl = _flips(t[span], s[span], max(0.5 * A, 3 * noise))
+    fl = hysteresis_flips(t[span], s[span], max(0.5 * A, 3 * noise))
     periods = (len(fl) - 1) / 2 if len(fl) > 1 else 0.0
     mean, spread = float(np.mean(th[win])), float(np.ptp(th[win]))
     ev.append(f"window [{tw:g}, {t[-1]:g}]: mean θ {mean:.2f}°, spread {spread:.2f}°, "

@@ -66,6 +66,7 @@ from typing import Any
 import numpy as np
 
 from femvesicle import config as _config
+from femvesicle.analysis import hysteresis_flips
 
 TOP_KEYS = ("base", "set", "grid", "point")
 KEY_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\.[A-Za-z_][A-Za-z0-9_]*")
@@ -590,17 +591,7 @@ def _period(t, s, amp) -> float:
         return math.nan
     noise = float(np.std(np.diff(s, 2)) / math.sqrt(6))
     h = max(0.5 * amp, 3 * noise)
-    flips, state = [], 0
-    for ti, si in zip(t, s):
-        if si > h and state <= 0:
-            if state < 0:
-                flips.append(ti)
-            state = 1
-        elif si < -h and state >= 0:
-            if state > 0:
-                flips.append(ti)
-            state = -1
-    f = np.array(flips)
+    f = hysteresis_flips(t, s, h)
     return float(np.median(f[2:] - f[:-2])) if len(f) >= 3 else math.nan
 
 
