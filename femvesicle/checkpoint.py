@@ -515,6 +515,23 @@ def _field_slabs(state, extra, node_key: np.ndarray, n_keys: int) -> tuple[list,
     return slabs, fields
 
 
+def _seal_h5(f, root_attrs: dict, err: str | None, label: str, tmp: Path) -> str | None:
+    """Unless a write failed already (``err``): the root attributes, then ``complete``; close
+    the file either way. Returns the first error (None: sealed)."""
+    if err is None:
+        try:
+            for k, v in root_attrs.items():
+                f.attrs[k] = v
+            f.attrs["complete"] = np.int64(1)
+        except Exception as e:  # noqa: BLE001
+            err = f"{label}: write failed: {_oserror_text(e)}"
+    try:
+        f.close()
+    except Exception as e:  # noqa: BLE001
+        err = err or f"{label}: closing {tmp} failed: {_oserror_text(e)}"
+    return err
+
+
 def _write_h5(comm, tmp: Path, slabs: list, root_attrs: dict, mode: str, label: str) -> None:
     """Write every slab and the root attributes (``complete`` last) to ``tmp``; raise
     CheckpointError on every rank on any failure."""
@@ -543,18 +560,7 @@ def _write_h5(comm, tmp: Path, slabs: list, root_attrs: dict, mode: str, label: 
             err = f"{label}: write failed: {_oserror_text(e)}"
         errs = comm.allgather(err)
         err = next((e for e in errs if e), None)
-        if err is None:
-            try:
-                for k, v in root_attrs.items():
-                    f.attrs[k] = v
-                f.attrs["complete"] = np.int64(1)
-            except Exception as e:  # noqa: BLE001
-                err = f"{label}: write failed: {_oserror_text(e)}"
-        try:
-            f.close()
-        except Exception as e:  # noqa: BLE001
-            err = err or f"{label}: closing {tmp} failed: {_oserror_text(e)}"
-        _agree(comm, err)
+        _agree(comm, _seal_h5(f, root_attrs, err, label, tmp))
         return
     # root: rank 0 gathers every dataset and writes it
     f = None
@@ -578,17 +584,7 @@ def _write_h5(comm, tmp: Path, slabs: list, root_attrs: dict, mode: str, label: 
             except Exception as e:  # noqa: BLE001
                 err = f"{label}: write failed: {_oserror_text(e)}"
     if comm.rank == 0:
-        try:
-            if err is None:
-                for k, v in root_attrs.items():
-                    f.attrs[k] = v
-                f.attrs["complete"] = np.int64(1)
-        except Exception as e:  # noqa: BLE001
-            err = f"{label}: write failed: {_oserror_text(e)}"
-        try:
-            f.close()
-        except Exception as e:  # noqa: BLE001
-            err = err or f"{label}: closing {tmp} failed: {_oserror_text(e)}"
+        err = _seal_h5(f, root_attrs, err, label, tmp)
     err = comm.bcast(err, root=0)
     if err is not None:
         raise CheckpointError(err)
