@@ -56,7 +56,8 @@ needs_exe = pytest.mark.skipif(EXE is None or MPI.COMM_WORLD.size > 1,
 
 
 def env():
-    e = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1", OMP_NUM_THREADS="1")
+    e = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1", OMP_NUM_THREADS="1",
+             PYTHONFAULTHANDLER="1")  # a crash in a run prints its stack
     e.pop("PETSC_OPTIONS", None)
     return e
 
@@ -70,6 +71,14 @@ def femvesicle(args, ranks=1, timeout=300, extra_env=None):
     """Run the CLI; returns the CompletedProcess (stdout, stderr as text)."""
     return subprocess.run(cmd(args, ranks), capture_output=True, text=True, timeout=timeout,
                           env=dict(env(), **(extra_env or {})), cwd=ROOT)
+
+
+def failure(r, out: Path) -> str:
+    """Everything a failed run left: exit code, stdout, stderr and the tail of its run.log."""
+    log = out / "run.log"
+    tail = "\n".join(log.read_text().splitlines()[-30:]) if log.is_file() else "(no run.log)"
+    return (f"exit {r.returncode}\n--- stdout\n{r.stdout}\n--- stderr\n{r.stderr}\n"
+            f"--- {log} (tail)\n{tail}")
 
 
 def sets(overrides):
@@ -88,18 +97,24 @@ def csv_rows(path: Path) -> int:
 
 def start_and_kill(args, out: Path, rng, min_rows: int, max_rows: int, sig=signal.SIGKILL, ranks=1):
     """Start ``femvesicle run ARGS --out OUT``, wait until it has written a random number of rows
-    in [min_rows, max_rows] and a checkpoint, then wait a random fraction of a second more and
-    send ``sig``. Returns (returncode, rows at the kill, stderr)."""
+    in [min_rows, max_rows] and a checkpoint, then wait a random fraction (at most 0.6 s) of the
+    time a row has taken so far, and send ``sig``: the kill lands inside the next row's interval,
+    however fast the machine. Returns (returncode, rows at the kill, stderr)."""
     target = rng.randint(min_rows, max_rows)
-    delay = rng.uniform(0.0, 0.6)
+    fraction = rng.uniform(0.0, 1.0)
     p = subprocess.Popen(cmd(list(args) + ["--out", str(out), "--quiet"], ranks), env=env(), cwd=ROOT,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     t0 = time.time()
+    t_first = None  # when the first row appeared (the set-up before it is not a row's time)
     while p.poll() is None and time.time() - t0 < 240:
-        if csv_rows(out / "diagnostics.csv") >= target and ck.list_checkpoints(out / "checkpoints"):
+        rows = csv_rows(out / "diagnostics.csv")
+        if rows >= 1 and t_first is None:
+            t_first = time.time()
+        if rows >= target and ck.list_checkpoints(out / "checkpoints"):
             break
-        time.sleep(0.02)
-    time.sleep(delay)
+        time.sleep(0.01)
+    per_row = (time.time() - t_first) / max(1, rows - 1) if t_first is not None else 0.0
+    time.sleep(fraction * min(0.6, per_row))
     rows = csv_rows(out / "diagnostics.csv")
     if p.poll() is None:
         if ranks == 1:
@@ -179,14 +194,18 @@ def check_series(folder: Path) -> None:
 @pytest.fixture(scope="module")
 def unbroken(tmp_path_factory):
     """The unbroken 1-rank run of a case, made once per module."""
-    made = {}
+    made, failed = {}, {}
     base = tmp_path_factory.mktemp("unbroken")
 
     def get(name, overrides):
+        # a failed reference run fails every test that needs it with its own message
+        assert name not in failed, f"the unbroken run {name!r} failed: {failed.get(name)}"
         if name not in made:
             out = base / name
             r = femvesicle(["run", *sets(overrides), "--out", str(out), "--quiet"])
-            assert r.returncode == 0, r.stderr
+            if r.returncode != 0:
+                failed[name] = failure(r, out)
+            assert r.returncode == 0, failed.get(name)
             made[name] = out
         return made[name]
 
