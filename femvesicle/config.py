@@ -187,8 +187,8 @@ class SolverConfig:
     newton_max: int = key(10, "coupling = implicit: Newton iterations per step at most; not converged by then "
                           "is a solver failure (1: one linearized step, accepted as it is); the first step of a run, "
                           "from the initial state, may take 3 times as many", ge=1)
-    newton_tol: float = key(1e-6, "coupling = implicit: Newton stops when max |δφ| of an iteration is below this",
-                            gt=0)
+    newton_tol: float = key(1e-6, "coupling = implicit: Newton stops when max |δφ| of an iteration, or the "
+                            "error it leaves (estimated from the contraction), is below this", gt=0)
     area: str = key("multiplier", "coupling = implicit: multiplier (a global tension solved in the step holds "
                     "S = S₀ to first order; the penalty M_s stays) or penalty (M_s alone)",
                     choices=("multiplier", "penalty"))

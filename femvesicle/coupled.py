@@ -3,7 +3,8 @@
 
     (u, p, φ, ω, g, λ)ⁿ⁺¹   backward Euler, Newton with the exact Jacobian
                             (``ufl.derivative``), ≤ solver.newton_max iterations
-                            until max |δφ| ≤ solver.newton_tol
+                            until max |δφ| ≤ solver.newton_tol, or the error
+                            estimated from the contraction is (``newton_error``)
     (c, ω_c)ⁿ⁺¹             CompositionStep, advected by uⁿ⁺¹, with ζ(φⁿ⁺¹), ωⁿ⁺¹
 
 The first step of a run may take 3 × newton_max iterations: it starts from the
@@ -69,6 +70,23 @@ ITERATIVE = lagged_lu(rtol=1e-10, atol=1e-14)
 #: the first step of a run (from the initial state) may take this many times solver.newton_max
 INITIAL_LAYER_NEWTON = 3
 PREFIX = "coupled_"
+
+
+def newton_error(change: float, previous: float) -> float:
+    """The error left in the iterate after a Newton update of size ``change`` (the one
+    before: ``previous``), estimated from the contraction Θ = change/previous as
+    Θ/(1 − Θ)·change (the tail of a geometric series: a bound for linear convergence,
+    an overestimate for quadratic); inf without a contraction (Θ ≥ 1 or no previous).
+
+    Why: the test max |δφ| ≤ newton_tol alone spends one more iteration (a matrix
+    assembly and two solves) to find that the last update was already small. At
+    ε = 0.05, h = ε/2, Ca = 36, Δt = 0.01 the changes are 5.3e-2, 8.5e-4, 1.7e-5,
+    2.7e-9: after the third, Θ = 0.020 and the estimate 3.4e-7 ≤ 1e-6, so three
+    iterations instead of four, for an error the fourth shows to be 2.7e-9."""
+    if not np.isfinite(previous) or change >= previous:
+        return np.inf
+    theta = change / previous
+    return theta / (1.0 - theta) * change
 
 
 def pin(W, i: int, point) -> fem.DirichletBC:
@@ -189,6 +207,7 @@ class ImplicitCoupled:
         # the first step of a run starts from the analytic profile, not a solution of the
         # scheme: an initial layer, where τ_S swings far from 0 (docs/implicit.md)
         n_max = INITIAL_LAYER_NEWTON * self.newton_max if s.step == 0 and self.newton_max > 1 else self.newton_max
+        previous = np.inf
         for k in range(n_max):
             self.tau.value = tau_pen + tau_S
             rec = rec + self._newton_step()
@@ -196,9 +215,12 @@ class ImplicitCoupled:
                 tau_S += self._d_tau
             change = s.comm.allreduce(float(np.abs(sys.w.x.array[phi_map]).max()), op=MPI.MAX)
             self.w.x.array[:] += sys.w.x.array
-            log.debug("coupled Newton %d: max |dphi| %.3e, tau_S %.6g", k + 1, change, tau_S)
-            if change <= self.newton_tol:
+            remaining = newton_error(change, previous)
+            log.debug("coupled Newton %d: max |dphi| %.3e (remaining error ~%.1e), tau_S %.6g",
+                      k + 1, change, remaining, tau_S)
+            if min(change, remaining) <= self.newton_tol:
                 break
+            previous = change
         else:
             if self.newton_max > 1:
                 raise SolverError(f"coupled step: Newton did not converge in {n_max} iterations "

@@ -171,12 +171,12 @@ def test_auto_dt_rows_on_output_times(tmp_path):
     assert res.state.step < 60  # Δt grew: ~0.12/60 would be 2e-3
 
 
-@pytest.mark.parametrize("dim, degree", [(2, 2), pytest.param(3, 1, marks=[pytest.mark.slow, pytest.mark.xfail(
-    strict=True, reason="3D coupled system: MUMPS LU fails (INFOG(1) = -9) on 27k dofs; needs the block "
-    "preconditioners of issue 12 (docs/implicit.md, '3D')")])])
+@pytest.mark.parametrize("dim, degree", [(2, 2), pytest.param(3, 1, marks=pytest.mark.slow)])
 def test_coupled_step_p2_and_3d(dim, degree):
     """P2 phase fields (2D) and a small 3D shear box (walls_periodic): Newton converges, the
-    area is held and ∫φ conserved."""
+    area is held and ∫φ conserved. In 3D the first step from the analytic profile is taken
+    at Δt = 10⁻⁵, as time.dt = "auto" does (at Δt = 10⁻³ or more Newton diverges from that
+    profile on this coarse mesh, docs/implicit.md, '3D'), then one at 10⁻³."""
     over = COARSE + ["mesh.degree=2", "mesh.h_membrane=0.2"] if dim == 2 else [
         "mesh.dim=3", "mesh.half_lengths=[1.2, 1.0, 1.0]", "vesicle.axes=[0.6, 0.45, 0.45]",
         "mesh.h_membrane=0.25", "mesh.h_bulk=0.5", "interface.eps_phi=0.125", "interface.eps_c=0.125",
@@ -184,8 +184,9 @@ def test_coupled_step_p2_and_3d(dim, degree):
     cfg, st, _ = setup(over + ["physics.flow='shear'", "physics.boundary='walls_periodic'"])
     step = ImplicitCoupled(st, cfg)
     phi0 = integral(st, st.phi)
-    step.advance(0.02)
-    assert step.newton_its < cfg.solver.newton_max
+    for dt in ((0.02,) if dim == 2 else (1e-5, 1e-3)):
+        step.advance(dt)  # (the composition step counts state.step: the second is no initial layer)
+        assert step.newton_its < cfg.solver.newton_max
     assert abs(step.area() / st.S0 - 1) < 1e-8
     assert abs(integral(st, st.phi) - phi0) <= 1e-9 * abs(phi0)
     step.destroy()

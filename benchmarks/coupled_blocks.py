@@ -1,0 +1,138 @@
+"""Block preconditioners for the implicit coupled system (docs/implicit.md, issue 12).
+
+    .venv/bin/python benchmarks/coupled_blocks.py [--dim 2|3] [--h H] [--eps EPS] [--dt DT]
+        [--Ca CA] [--order membrane|flow] [--flow lu|schur-amg] [--direct] [--opts "k=v ..."]
+
+Assembles the Jacobian of the first Newton iteration (from the initial state) on
+a shear box (walls_periodic; 3D: the small box of tests/test_coupled.py) and
+solves J x = −F with FGMRES (rtol 10⁻¹⁰) preconditioned by a multiplicative
+fieldsplit over two groups of forms.coupled.FIELDS: membrane (φ, ω, g) and flow
+(u, p̂, λ̂), ``--order`` first. Each group: MUMPS LU; ``--flow schur-amg`` makes
+the flow group one application of a Schur fieldsplit (u | p̂, λ̂) with
+BoomerAMG on u and ``selfp`` + Jacobi on the Schur complement (options of the
+flow group under the prefix ``fieldsplit_flow_``, settable with ``--opts``).
+``--direct``: a MUMPS LU of the whole system instead. Prints the outer
+iterations, seconds and the true relative residual. Serial.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+from mpi4py import MPI
+from petsc4py import PETSc
+
+from femvesicle import config
+from femvesicle.coupled import ImplicitCoupled
+from femvesicle.forms.coupled import FIELDS
+from femvesicle.initial import initial_state
+from femvesicle.meshes.box import mesh_from_config
+from femvesicle.solvers import field_index_sets
+
+MEMBRANE, FLOW = ("phi", "omega", "g"), ("u", "p", "lam")
+SCHUR_AMG = {"ksp_type": "preonly", "pc_fieldsplit_type": "schur", "pc_fieldsplit_schur_precondition": "selfp",
+             "pc_fieldsplit_schur_fact_type": "upper", "fieldsplit_u_ksp_type": "preonly",
+             "fieldsplit_u_pc_type": "hypre", "fieldsplit_plam_ksp_type": "preonly",
+             "fieldsplit_plam_pc_type": "jacobi"}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--dim", type=int, default=3)
+    ap.add_argument("--h", type=float, default=None, help="h_membrane (2D 0.05, 3D 0.25)")
+    ap.add_argument("--eps", type=float, default=None, help="eps_phi = eps_c (2D 0.05, 3D 0.125)")
+    ap.add_argument("--dt", type=float, default=0.02)
+    ap.add_argument("--Ca", type=float, default=None)
+    ap.add_argument("--order", choices=("membrane", "flow"), default="membrane")
+    ap.add_argument("--flow", choices=("lu", "schur-amg"), default="lu")
+    ap.add_argument("--direct", action="store_true")
+    ap.add_argument("--opts", default="", help="extra PETSc options, 'key=value ...' (no leading -)")
+    a = ap.parse_args()
+    comm = MPI.COMM_WORLD
+    if comm.size > 1:
+        sys.exit("serial only")
+    h = a.h or (0.05 if a.dim == 2 else 0.25)
+    eps = a.eps or (0.05 if a.dim == 2 else 0.125)
+    over = [f"mesh.h_membrane={h}", f"interface.eps_phi={eps}", f"interface.eps_c={eps}"]
+    over += (["mesh.dim=3", "mesh.half_lengths=[1.2, 1.0, 1.0]", "vesicle.axes=[0.6, 0.45, 0.45]",
+              f"mesh.h_bulk={max(0.5, 2 * h)}", "mesh.band_width=0.25"] if a.dim == 3 else ["mesh.h_bulk=0.25"])
+    over += ["solver.coupling='implicit'", "physics.flow='shear'", "physics.boundary='walls_periodic'"]
+    if a.Ca is not None:
+        over.append(f"physics.Ca={a.Ca}")
+    cfg = config.load(overrides=over)
+    mesh, _, ft = mesh_from_config(comm, cfg)
+    st = initial_state(mesh, ft, cfg)
+    step = ImplicitCoupled(st, cfg)
+    s = step.system
+    step.dt.value = a.dt
+    s.gather(step.w)
+    step.w.x.scatter_forward()
+    step._b()
+    s.assemble_matrix()
+    s.assemble_rhs()
+    A, b = s.A, s.b
+    print(f"{a.dim}D h = {h}, eps = {eps}, dt = {a.dt}, Ca = {cfg.physics.Ca}: {A.getSize()[0]} dofs")
+
+    opts = PETSc.Options()
+    for pre in ("", "fieldsplit_membrane_", "fieldsplit_flow_"):
+        opts[pre + "mat_mumps_icntl_14"] = 400
+    if a.flow == "schur-amg":
+        for k, v in SCHUR_AMG.items():
+            opts["fieldsplit_flow_" + k] = v
+    for kv in a.opts.split():
+        k, _, v = kv.partition("=")
+        opts[k] = v
+    iss = field_index_sets(step.W)
+
+    def indices(names):
+        return np.sort(np.concatenate([iss[FIELDS.index(n)].getIndices() for n in names]))
+
+    def IS(idx):
+        return PETSc.IS().createGeneral(np.asarray(idx).astype(PETSc.IntType), comm=comm)
+
+    ksp = PETSc.KSP().create(comm)
+    ksp.setOperators(A)
+    pc = ksp.getPC()
+    if a.direct:
+        ksp.setType("preonly")
+        pc.setType("lu")
+        pc.setFactorSolverType("mumps")
+    else:
+        ksp.setType("fgmres")
+        ksp.setTolerances(rtol=1e-10, atol=1e-16, max_it=300)
+        ksp.setGMRESRestart(300)
+        pc.setType("fieldsplit")
+        groups = {"membrane": MEMBRANE, "flow": FLOW}
+        order = [a.order] + [g for g in groups if g != a.order]
+        pc.setFieldSplitIS(*[(g, IS(indices(groups[g]))) for g in order])
+        pc.setFieldSplitType(PETSc.PC.CompositeType.MULTIPLICATIVE)
+        pc.setUp()
+        for g, sub in zip(order, pc.getFieldSplitSubKSP()):
+            sub.setOptionsPrefix(f"fieldsplit_{g}_")
+            if g == "flow" and a.flow == "schur-amg":
+                gf = indices(FLOW)
+                u = np.searchsorted(gf, indices(("u",)))
+                plam = np.searchsorted(gf, indices(("p", "lam")))
+                sub.getPC().setType("fieldsplit")
+                sub.getPC().setFieldSplitIS(("u", IS(u)), ("plam", IS(plam)))
+            else:
+                sub.setType("preonly")
+                sub.getPC().setType("lu")
+                sub.getPC().setFactorSolverType("mumps")
+            sub.setFromOptions()
+    ksp.setFromOptions()
+    x = b.duplicate()
+    t0 = time.perf_counter()
+    ksp.solve(b, x)
+    r = b.duplicate()
+    A.mult(x, r)
+    r.axpy(-1.0, b)
+    label = "direct (MUMPS)" if a.direct else f"{a.order} first, flow {a.flow}"
+    print(f"{label}: reason {ksp.getConvergedReason()}, {ksp.getIterationNumber()} iterations, "
+          f"{time.perf_counter() - t0:.1f} s, relative residual {r.norm() / b.norm():.2e}")
+
+
+if __name__ == "__main__":
+    main()
