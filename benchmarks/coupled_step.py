@@ -3,7 +3,20 @@
     python benchmarks/coupled_step.py [--dim 2|3] [--steps N] [--h H] [--mu-ratio R]
                                       [--boundary walls_periodic] [--fluid direct]
     python benchmarks/coupled_step.py --config configs/sec32_d070_small.toml [--steps N]
+    python benchmarks/coupled_step.py --coupling implicit --config configs/shear_2d.toml --eps 0.05 --h 0.025
+    python benchmarks/coupled_step.py --coupling implicit --small3d --h 0.25 --eps 0.125 [--dt DT]
     mpirun -n 2 python benchmarks/coupled_step.py --dim 3
+
+Both modes also print the "unit" of issue 12 — one P1 Poisson solve (CG +
+BoomerAMG, rtol 1e-8, assembly included) on the same mesh in the same process —
+the step in units, and the peak resident memory (max over ranks).
+
+``--coupling implicit``: the implicit coupled step (femvesicle.coupled) with its
+default solver (GMRES + lagged MUMPS LU); the first step, from the analytic
+profile, is taken at Δt = 10⁻⁵ (as time.dt = "auto" does), Δt then grows 1.5× a step
+up to ``--dt`` (untimed: a jump to 5·10⁻³ from the profile makes Newton diverge),
+then ``--steps`` steps at ``--dt`` are timed: seconds, Newton iterations, GMRES iterations
+and LU factorizations per step.
 
 Prints one table (rank 0). Times are wall-clock maxima over ranks, averaged over
 the steps after the first (which includes JIT, first factorizations and AMG set-ups);
@@ -35,17 +48,25 @@ def main():
     ap.add_argument("--mu-ratio", type=float, default=None, help="physics.mu_ratio (viscosity contrast)")
     ap.add_argument("--boundary", default=None, help="physics.boundary")
     ap.add_argument("--fluid", default=None, help="solver.fluid (iterative or direct)")
+    ap.add_argument("--coupling", choices=("split", "implicit"), default="split")
+    ap.add_argument("--small3d", action="store_true", help="the small 3D shear box of tests/test_coupled.py "
+                    "(box [1.2, 1, 1], axes [0.6, 0.45, 0.45], h_bulk max(0.5, 2h), band 0.25)")
+    ap.add_argument("--eps", type=float, default=None, help="eps_phi = eps_c (default: the config's)")
+    ap.add_argument("--dt", type=float, default=None, help="implicit: the timed steps' dt (default 0.005)")
     ap.add_argument("--config", default=None, help="a TOML config instead of the built-in set-up "
-                    "(--dim and --h are then ignored)")
+                    "(--dim and the box are then the config's; --h and --eps still apply)")
     args = ap.parse_args()
     quiet_jit_logging()
     comm = MPI.COMM_WORLD
     if args.config:
         over = []
     else:
-        h = args.h or (0.025 if args.dim == 2 else 0.1)
+        h = args.h or (0.025 if args.dim == 2 and not args.small3d else 0.1)
         over = [f"mesh.dim={args.dim}", f"mesh.h_membrane={h}", "physics.flow='shear'", "time.dt=0.0005"]
-        if args.dim == 3:
+        if args.small3d:
+            over = ["mesh.dim=3", f"mesh.h_membrane={h}", "physics.flow='shear'", "mesh.half_lengths=[1.2,1.0,1.0]",
+                    "vesicle.axes=[0.6,0.45,0.45]", f"mesh.h_bulk={max(0.5, 2 * h)}", "mesh.band_width=0.25"]
+        elif args.dim == 3:
             over += ["mesh.half_lengths=[1.6,1.2,1.2]", "mesh.h_bulk=0.4", "mesh.band_width=0.15"]
     if args.iterative:
         over += ["solver.membrane='iterative'", "solver.composition='iterative'"]
@@ -55,10 +76,19 @@ def main():
         over += [f"physics.boundary='{args.boundary}'"]
     if args.fluid:
         over += [f"solver.fluid='{args.fluid}'"]
+    if args.config and args.h:
+        over += [f"mesh.h_membrane={args.h}"]
+    if args.eps:
+        over += [f"interface.eps_phi={args.eps}", f"interface.eps_c={args.eps}"]
+    if args.coupling == "implicit":
+        over += ["solver.coupling='implicit'", "physics.boundary='walls_periodic'"]
     cfg = config.load(args.config, overrides=over)
     h, dim = cfg.mesh.h_membrane, cfg.mesh.dim
     mesh, _, ft = mesh_from_config(comm, cfg)
     st = initial_state(mesh, ft, cfg)
+    unit = poisson_unit(mesh)
+    if args.coupling == "implicit":
+        return implicit(st, cfg, args.steps, args.dt or 0.005, unit)
     steps = Coupled(st, cfg)
     parts = {
         "membrane": lambda: steps.membrane.advance(cfg.time.dt),
@@ -102,6 +132,94 @@ def main():
         fl = steps.fluid
         print(f"  velocity matrix: {fl.velocity.assemblies} assemblies, "
               f"{fl.velocity.lag.setups} preconditioner builds in {args.steps} steps")
+    report_units(comm, total if comm.rank == 0 else None, unit)
+
+
+def poisson_unit(mesh, repeat: int = 2) -> float:
+    """Seconds of one P1 Poisson solve on ``mesh`` (−Δu = 1, u = 0 on the boundary; CG +
+    BoomerAMG, rtol 1e-8; assembly, set-up and solve), the best of ``repeat`` (the
+    first includes the JIT), max over ranks."""
+    import ufl
+    from dolfinx import fem
+    import dolfinx.fem.petsc as fp
+    from dolfinx import mesh as dmesh
+    from petsc4py import PETSc
+
+    comm = mesh.comm
+    V = fem.FunctionSpace(mesh, ("Lagrange", 1))
+    u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
+    tdim = mesh.topology.dim
+    mesh.topology.create_connectivity(tdim - 1, tdim)
+    facets = dmesh.exterior_facet_indices(mesh.topology)
+    bc = fem.dirichletbc(PETSc.ScalarType(0), fem.locate_dofs_topological(V, tdim - 1, facets), V)
+    a = fem.form(ufl.inner(ufl.grad(u), ufl.grad(v)) * ufl.dx)
+    L = fem.form(v * ufl.dx)
+    best = float("inf")
+    for _ in range(repeat):
+        comm.barrier()
+        t0 = time.perf_counter()
+        A = fp.assemble_matrix(a, bcs=[bc])
+        A.assemble()
+        b = fp.assemble_vector(L)
+        fp.apply_lifting(b, [a], [[bc]])
+        b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+        fp.set_bc(b, [bc])
+        ksp = PETSc.KSP().create(comm)
+        ksp.setOperators(A)
+        ksp.setType("cg")
+        ksp.setTolerances(rtol=1e-8)
+        ksp.getPC().setType("hypre")
+        x = b.duplicate()
+        ksp.solve(b, x)
+        if ksp.getConvergedReason() <= 0:
+            raise RuntimeError(f"Poisson unit: CG did not converge ({ksp.getConvergedReason()})")
+        best = min(best, comm.allreduce(time.perf_counter() - t0, op=MPI.MAX))
+        for obj in (ksp, A, b, x):
+            obj.destroy()
+    return best
+
+
+def peak_rss_gb(comm) -> float:
+    """Peak resident set size, max over ranks (GB)."""
+    import resource
+
+    return comm.allreduce(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, op=MPI.MAX) / 1e6
+
+
+def report_units(comm, step_seconds, unit: float) -> None:
+    peak = peak_rss_gb(comm)
+    if comm.rank == 0:
+        print(f"  Poisson unit (P1, CG + BoomerAMG, rtol 1e-8) {unit:.4f} s: the step is "
+              f"{step_seconds / unit:.1f} units; peak RSS {peak:.2f} GB")
+
+
+def implicit(st, cfg, nsteps: int, dt: float, unit: float) -> None:
+    """Time ``nsteps`` implicit coupled steps at ``dt`` after an untimed ramp from 1e-5."""
+    from femvesicle.coupled import ImplicitCoupled
+
+    comm = st.comm
+    step = ImplicitCoupled(st, cfg)
+    warm = 1e-5
+    while warm < dt:  # Δt grows by at most 1.5× a step, as time.dt = "auto" lets it (untimed)
+        step.advance(warm)
+        warm *= 1.5
+    rows = []
+    for _ in range(nsteps):
+        comm.barrier()
+        t0 = time.perf_counter()
+        rec = step.advance(dt)
+        rows.append((comm.allreduce(time.perf_counter() - t0, op=MPI.MAX), step.newton_its, rec.iterations,
+                     rec.factorizations))
+    r = np.array(rows, dtype=float)
+    mesh = st.mesh
+    if comm.rank == 0:
+        print(f"implicit coupled step, {st.dim}D, {comm.size} rank(s), h_membrane {cfg.mesh.h_membrane}, "
+              f"eps {cfg.interface.eps_phi}, {mesh.topology.index_map(st.dim).size_global} cells, dt {dt:g}; "
+              f"{step.W.dofmap.index_map.size_global} dofs (P1 {st.V.dofmap.index_map.size_global})")
+        print(f"  per step (mean of {nsteps}): {r[:, 0].mean():.2f} s, {r[:, 1].mean():.1f} Newton its, "
+              f"{r[:, 2].mean():.1f} GMRES its (composition included), {r[:, 3].mean():.1f} factorizations")
+    report_units(comm, r[:, 0].mean() if comm.rank == 0 else None, unit)
+    step.destroy()
 
 
 if __name__ == "__main__":
