@@ -190,3 +190,17 @@ def test_coupled_step_p2_and_3d(dim, degree):
     assert abs(step.area() / st.S0 - 1) < 1e-8
     assert abs(integral(st, st.phi) - phi0) <= 1e-9 * abs(phi0)
     step.destroy()
+
+
+def test_newton_error_estimate():
+    """The error left after an update: Θ/(1 − Θ)·change for a contraction Θ < 1 (the tail of the
+    geometric series: exact for linear convergence), inf without one."""
+    from femvesicle.coupled import newton_error
+
+    # linear convergence with Θ = 0.5: updates 1, 0.5, 0.25, ... leave 0.5 + 0.25 + ... = 0.5 after the second
+    assert newton_error(0.5, 1.0) == pytest.approx(0.5, rel=1e-15)
+    assert newton_error(1e-5, 1e-3) == pytest.approx(0.01 / 0.99 * 1e-5, rel=1e-14)
+    assert newton_error(2.0, 1.0) == np.inf  # growing: no estimate
+    assert newton_error(1e-3, np.inf) == np.inf  # first iteration
+    # the measured sequence of docs/implicit.md: the third update stops Newton at tol 1e-6
+    assert newton_error(1.7e-5, 8.5e-4) < 1e-6 < newton_error(8.5e-4, 5.3e-2)
