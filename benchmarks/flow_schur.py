@@ -1,0 +1,179 @@
+"""Schur-complement approximations for the flow block (u | p̂, λ̂) of the coupled Jacobian
+(docs/implicit.md "The flow block's Schur complement", issue 12).
+
+    .venv/bin/python benchmarks/flow_schur.py [--dim 2|3] [--h H] [--eps EPS] [--dt DT]
+        [--cand diag|coupled|scALPHA] [--u-amg] [--eig]
+
+Assembles the first Newton Jacobian on the shear box of benchmarks/coupled_blocks.py,
+takes its flow block J_f = [[A, Bᵀ], [B, −C̃]] (B: the continuity and local-inextensibility
+rows, C̃ = diag(0, ξε²∫φ²∇λ̂·∇w)) and solves J_f x = b_f with FGMRES (rtol 10⁻⁸) under a lower
+Schur factorization: A by MUMPS (``--u-amg``: one BoomerAMG V-cycle), the Schur complement
+S = −(B A⁻¹ Bᵀ + C̃) by an exact LU of a candidate Ŝ (assembled with the step's periodic
+constraint and pins):
+
+- ``diag``:    −[M_p/μ ⊕ (M_{ζ²}/μ + C)]        (the mass-matrix analogue for each constraint)
+- ``coupled``: −[(1/μ)[[M_p, a M_ζ], [a M_ζ, a M_{ζ²}]] + C̃], a = (d − 1)/d (the isotropic
+  average of |P k|²/|k|², the constant-coefficient symbol of the p̂–λ̂ cross term)
+- ``scALPHA``: ``diag`` with M_{ζ²} scaled by ALPHA.
+
+``--eig`` (small meshes): the dense S and the spectrum of Ŝ⁻¹S, the same for the p̂ part
+alone and for λ̂ after p̂ is eliminated, with the share of the slowest λ̂ modes that sits in
+the band |φ| < 0.9. Serial.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+import ufl
+from dolfinx import fem
+from mpi4py import MPI
+from petsc4py import PETSc
+
+from femvesicle import config
+from femvesicle.coupled import ImplicitCoupled
+from femvesicle.forms import energy as E
+from femvesicle.forms.coupled import FIELDS
+from femvesicle.initial import initial_state
+from femvesicle.meshes.box import mesh_from_config
+from femvesicle.solvers import field_index_sets
+
+
+def candidate(name, W, phi, phys, eps, dim):
+    """The form −Ŝ (positive) of a candidate, on the trial/test functions of W."""
+    _, p, _, _, _, lam = ufl.TrialFunctions(W)
+    _, q, _, _, _, w = ufl.TestFunctions(W)
+    mu, z = E.mu(phi, phys.mu_ratio), E.zeta(phi, eps)
+    C = phys.xi * eps**2 * phi**2 * ufl.inner(ufl.grad(lam), ufl.grad(w))
+    Mp, Ml = p * q / mu, z**2 * lam * w / mu
+    if name == "diag":
+        return Mp + Ml + C
+    if name == "coupled":
+        a = (dim - 1) / dim
+        return Mp + a * Ml + a * z * (p * w + lam * q) / mu + C
+    if name.startswith("sc"):
+        return Mp + float(name[2:]) * Ml + C
+    raise SystemExit(f"unknown candidate {name!r}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--dim", type=int, default=2)
+    ap.add_argument("--h", type=float, default=0.1)
+    ap.add_argument("--eps", type=float, default=0.1)
+    ap.add_argument("--dt", type=float, default=0.02)
+    ap.add_argument("--cand", default="diag")
+    ap.add_argument("--u-amg", action="store_true")
+    ap.add_argument("--eig", action="store_true")
+    a = ap.parse_args()
+    comm = MPI.COMM_WORLD
+    if comm.size > 1:
+        sys.exit("serial only")
+    over = [f"mesh.h_membrane={a.h}", f"interface.eps_phi={a.eps}", f"interface.eps_c={a.eps}"]
+    over += (["mesh.dim=3", "mesh.half_lengths=[1.2, 1.0, 1.0]", "vesicle.axes=[0.6, 0.45, 0.45]",
+              f"mesh.h_bulk={max(0.5, 2 * a.h)}", "mesh.band_width=0.25"] if a.dim == 3 else ["mesh.h_bulk=0.25"])
+    over += ["solver.coupling='implicit'", "physics.flow='shear'", "physics.boundary='walls_periodic'"]
+    cfg = config.load(overrides=over)
+    mesh, _, ft = mesh_from_config(comm, cfg)
+    st = initial_state(mesh, ft, cfg)
+    step = ImplicitCoupled(st, cfg)
+    s = step.system
+    step.dt.value = a.dt
+    s.gather(step.w)
+    step.w.x.scatter_forward()
+    step._b()
+    s.assemble_matrix()
+    s.assemble_rhs()
+    iss = field_index_sets(step.W)
+
+    def idx(names):
+        return np.sort(np.concatenate([iss[FIELDS.index(n)].getIndices() for n in names]))
+
+    def IS(i):
+        return PETSc.IS().createGeneral(np.asarray(i).astype(PETSc.IntType), comm=comm)
+
+    flow = idx(("u", "p", "lam"))
+    fl = IS(flow)
+    Jf = s.A.createSubMatrix(fl, fl)
+    bf = s.b.getSubVector(fl).copy()
+    iu, ipl = IS(np.searchsorted(flow, idx(("u",)))), IS(np.searchsorted(flow, idx(("p", "lam"))))
+    form = candidate(a.cand, step.W, st.phi, cfg.physics, cfg.interface.eps_phi, a.dim)
+    Shat = step.space.matrix(fem.form(-form * ufl.dx), s.bcs).createSubMatrix(fl, fl).createSubMatrix(ipl, ipl)
+    print(f"{a.dim}D h = {a.h}, eps = {a.eps}, dt = {a.dt}, candidate {a.cand}: flow block {Jf.getSize()[0]} dofs, "
+          f"(p, lam) {Shat.getSize()[0]}")
+
+    ksp = PETSc.KSP().create(comm)
+    ksp.setOperators(Jf)
+    ksp.setType("fgmres")
+    ksp.setTolerances(rtol=1e-8, atol=1e-20, max_it=400)
+    ksp.setGMRESRestart(400)
+    pc = ksp.getPC()
+    pc.setType("fieldsplit")
+    pc.setFieldSplitIS(("u", iu), ("plam", ipl))
+    pc.setFieldSplitType(PETSc.PC.CompositeType.SCHUR)
+    pc.setFieldSplitSchurFactType(PETSc.PC.SchurFactType.LOWER)
+    pc.setFieldSplitSchurPreType(PETSc.PC.SchurPreType.USER, Shat)
+    pc.setUp()
+    ku, ks = pc.getFieldSplitSubKSP()
+    for sub, amg in ((ku, a.u_amg), (ks, False)):
+        sub.setType("preonly")
+        if amg:
+            sub.getPC().setType("hypre")
+        else:
+            sub.getPC().setType("lu")
+            sub.getPC().setFactorSolverType("mumps")
+    x = bf.duplicate()
+    t0 = time.perf_counter()
+    ksp.solve(bf, x)
+    print(f"  FGMRES: reason {ksp.getConvergedReason()}, {ksp.getIterationNumber()} iterations, "
+          f"{time.perf_counter() - t0:.1f} s (A: {'BoomerAMG' if a.u_amg else 'LU'})")
+    if a.eig:
+        spectrum(Jf, iu, ipl, Shat, idx, step.W, st.phi)
+
+
+def spectrum(Jf, iu, ipl, Shat, idx, W, phi) -> None:
+    """Dense S = J_plam − B A⁻¹ Bᵀ and the spectra of Ŝ⁻¹S (all, p̂ part, λ̂ after p̂)."""
+    import scipy.linalg as sla
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    def csr(M):
+        ai, aj, av = M.getValuesCSR()
+        return sp.csr_matrix((av, aj, ai), shape=M.getSize())
+
+    A, Bt, B = (csr(Jf.createSubMatrix(r, c)) for r, c in ((iu, iu), (iu, ipl), (ipl, iu)))
+    S = csr(Jf.createSubMatrix(ipl, ipl)).toarray() - B @ spla.splu(A.tocsc()).solve(Bt.toarray())
+    Sh = csr(Shat).toarray()
+    pl = idx(("p", "lam"))
+    ip, il = np.searchsorted(pl, idx(("p",))), np.searchsorted(pl, idx(("lam",)))
+
+    def show(label, X, Y):
+        ev = np.sort(sla.eigvals(X, Y).real)
+        print(f"  {label}: eigenvalues of Shat^-1 S in [{ev[0]:.3g}, {ev[-1]:.3g}]; "
+              f"percentiles 1, 5, 50, 95, 99: " + ", ".join(f"{v:.3g}" for v in np.percentile(ev, [1, 5, 50, 95, 99])))
+
+    show("(p, lam)", S, Sh)
+    Spp = S[np.ix_(ip, ip)]
+    show("p alone", Spp, Sh[np.ix_(ip, ip)])
+    Sl = S[np.ix_(il, il)] - S[np.ix_(il, ip)] @ np.linalg.solve(Spp, S[np.ix_(ip, il)])
+    Shl = Sh[np.ix_(il, il)]
+    show("lam after p", Sl, Shl)
+    V5, m5 = W.sub(FIELDS.index("lam")).collapse()
+    f5 = fem.Function(V5)
+    f5.interpolate(phi)
+    where = {int(g): i for i, g in enumerate(m5)}
+    phil = np.array([f5.x.array[where[int(pl[i])]] for i in il])
+    band = np.abs(phil) < 0.9
+    w, V = sla.eig(Sl, Shl)
+    order = np.argsort(w.real)
+    print(f"  lam dofs in the band |phi| < 0.9: {band.sum()} of {band.size}; the slowest lam modes:")
+    for k in order[:6]:
+        e = np.abs(V[:, k].real) ** 2
+        e /= e.sum()
+        print(f"    eigenvalue {w[k].real:.4f}: share in the band {e[band].sum():.2f}")
+
+
+if __name__ == "__main__":
+    main()
