@@ -207,14 +207,21 @@ def test_plan_of_existing_run_folders(tmp_path, capsys):
 def test_example_sweep_files_load():
     """configs/sweeps/*.toml: every point of every example sweep is a valid configuration."""
     files = sorted((ROOT / "configs" / "sweeps").glob("*.toml"))
-    assert {f.stem for f in files} >= {"v3_small", "v3_paper", "v4_small", "v4_paper"}
+    assert {f.stem for f in files} >= {"v3_small", "v3_paper", "v4_small", "v4_paper", "v2_2d"}
     cwd = os.getcwd()
     try:
         os.chdir(ROOT)
         for f in files:
             swp = sw.load_sweep(f)
-            assert len(swp.points) >= 15 and swp.base.parent == ROOT / "configs", f
-            assert all(p.cfg.mesh.dim == 3 and p.cfg.output.checkpoint_every > 0 for p in swp.points)
+            assert swp.base.parent == ROOT / "configs", f
+            assert all(p.cfg.output.checkpoint_every > 0 for p in swp.points), f
+            if f.stem.startswith(("v3", "v4")):  # the phase diagrams: 3D, at least 3 x 5 points
+                assert len(swp.points) >= 15 and all(p.cfg.mesh.dim == 3 for p in swp.points), f
+        v2 = sw.load_sweep(ROOT / "configs" / "sweeps" / "v2_2d.toml")
+        # section 3.2's three vesicles (MODEL.md V2): (d2, a_ld, Cn), at Ca = 36
+        assert sorted((p.cfg.vesicle.axes[1], p.cfg.composition.a_ld, p.cfg.physics.Cn) for p in v2.points) == [
+            (0.25, 0.5, 8.0), (0.35, 0.6, 2.0), (0.7, 0.7, 0.2)]
+        assert all(p.cfg.physics.Ca == 36 and p.cfg.mesh.dim == 2 for p in v2.points)
     finally:
         os.chdir(cwd)
     os.chdir("/")
