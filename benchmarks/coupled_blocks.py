@@ -38,6 +38,30 @@ SCHUR_AMG = {"ksp_type": "preonly", "pc_fieldsplit_type": "schur", "pc_fieldspli
              "fieldsplit_plam_pc_type": "jacobi"}
 
 
+def first_jacobian(comm, dim: int, h: float, eps: float, dt: float, Ca: float | None = None):
+    """The shear box of this benchmark (walls_periodic, implicit coupling; 3D: the small box
+    of tests/test_coupled.py) with the first Newton Jacobian and residual assembled at Δt = dt
+    from the initial state. Returns (cfg, step); the system is ``step.system`` (A, b)."""
+    over = [f"mesh.h_membrane={h}", f"interface.eps_phi={eps}", f"interface.eps_c={eps}"]
+    over += (["mesh.dim=3", "mesh.half_lengths=[1.2, 1.0, 1.0]", "vesicle.axes=[0.6, 0.45, 0.45]",
+              f"mesh.h_bulk={max(0.5, 2 * h)}", "mesh.band_width=0.25"] if dim == 3 else ["mesh.h_bulk=0.25"])
+    over += ["solver.coupling='implicit'", "physics.flow='shear'", "physics.boundary='walls_periodic'"]
+    if Ca is not None:
+        over.append(f"physics.Ca={Ca}")
+    cfg = config.load(overrides=over)
+    mesh, _, ft = mesh_from_config(comm, cfg)
+    st = initial_state(mesh, ft, cfg)
+    step = ImplicitCoupled(st, cfg)
+    s = step.system
+    step.dt.value = dt
+    s.gather(step.w)
+    step.w.x.scatter_forward()
+    step._b()
+    s.assemble_matrix()
+    s.assemble_rhs()
+    return cfg, step
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--dim", type=int, default=3)
@@ -55,23 +79,8 @@ def main() -> None:
         sys.exit("serial only")
     h = a.h or (0.05 if a.dim == 2 else 0.25)
     eps = a.eps or (0.05 if a.dim == 2 else 0.125)
-    over = [f"mesh.h_membrane={h}", f"interface.eps_phi={eps}", f"interface.eps_c={eps}"]
-    over += (["mesh.dim=3", "mesh.half_lengths=[1.2, 1.0, 1.0]", "vesicle.axes=[0.6, 0.45, 0.45]",
-              f"mesh.h_bulk={max(0.5, 2 * h)}", "mesh.band_width=0.25"] if a.dim == 3 else ["mesh.h_bulk=0.25"])
-    over += ["solver.coupling='implicit'", "physics.flow='shear'", "physics.boundary='walls_periodic'"]
-    if a.Ca is not None:
-        over.append(f"physics.Ca={a.Ca}")
-    cfg = config.load(overrides=over)
-    mesh, _, ft = mesh_from_config(comm, cfg)
-    st = initial_state(mesh, ft, cfg)
-    step = ImplicitCoupled(st, cfg)
+    cfg, step = first_jacobian(comm, a.dim, h, eps, a.dt, a.Ca)
     s = step.system
-    step.dt.value = a.dt
-    s.gather(step.w)
-    step.w.x.scatter_forward()
-    step._b()
-    s.assemble_matrix()
-    s.assemble_rhs()
     A, b = s.A, s.b
     print(f"{a.dim}D h = {h}, eps = {eps}, dt = {a.dt}, Ca = {cfg.physics.Ca}: {A.getSize()[0]} dofs")
 

@@ -32,12 +32,10 @@ from dolfinx import fem
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from femvesicle import config
-from femvesicle.coupled import ImplicitCoupled
+from coupled_blocks import first_jacobian
 from femvesicle.forms import energy as E
 from femvesicle.forms.coupled import FIELDS
-from femvesicle.initial import initial_state
-from femvesicle.meshes.box import mesh_from_config
+from femvesicle.forms.fluid import P
 from femvesicle.solvers import field_index_sets
 
 
@@ -71,21 +69,8 @@ def main() -> None:
     comm = MPI.COMM_WORLD
     if comm.size > 1:
         sys.exit("serial only")
-    over = [f"mesh.h_membrane={a.h}", f"interface.eps_phi={a.eps}", f"interface.eps_c={a.eps}"]
-    over += (["mesh.dim=3", "mesh.half_lengths=[1.2, 1.0, 1.0]", "vesicle.axes=[0.6, 0.45, 0.45]",
-              f"mesh.h_bulk={max(0.5, 2 * a.h)}", "mesh.band_width=0.25"] if a.dim == 3 else ["mesh.h_bulk=0.25"])
-    over += ["solver.coupling='implicit'", "physics.flow='shear'", "physics.boundary='walls_periodic'"]
-    cfg = config.load(overrides=over)
-    mesh, _, ft = mesh_from_config(comm, cfg)
-    st = initial_state(mesh, ft, cfg)
-    step = ImplicitCoupled(st, cfg)
-    s = step.system
-    step.dt.value = a.dt
-    s.gather(step.w)
-    step.w.x.scatter_forward()
-    step._b()
-    s.assemble_matrix()
-    s.assemble_rhs()
+    cfg, step = first_jacobian(comm, a.dim, a.h, a.eps, a.dt)
+    s, st = step.system, step.state
     iss = field_index_sets(step.W)
 
     def idx(names):
@@ -130,11 +115,14 @@ def main() -> None:
     print(f"  FGMRES: reason {ksp.getConvergedReason()}, {ksp.getIterationNumber()} iterations, "
           f"{time.perf_counter() - t0:.1f} s (A: {'BoomerAMG' if a.u_amg else 'LU'})")
     if a.eig:
-        spectrum(Jf, iu, ipl, Shat, idx, step.W, st.phi)
+        spectrum(Jf, iu, ipl, Shat, idx, step, fl, cfg)
 
 
-def spectrum(Jf, iu, ipl, Shat, idx, W, phi) -> None:
-    """Dense S = J_plam − B A⁻¹ Bᵀ and the spectra of Ŝ⁻¹S (all, p̂ part, λ̂ after p̂)."""
+def spectrum(Jf, iu, ipl, Shat, idx, step, fl, cfg) -> None:
+    """Dense S = J_plam − B A⁻¹ Bᵀ and the spectra of Ŝ⁻¹S (all, p̂ part, λ̂ after p̂), and for
+    λ̂ after p̂ the dense half-order candidate C + θ M^{1/2} f(M^{-1/2} K_Γ M^{-1/2}) M^{1/2}
+    (``half_order``)."""
+    W, phi = step.W, step.state.phi
     import scipy.linalg as sla
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
@@ -168,11 +156,47 @@ def spectrum(Jf, iu, ipl, Shat, idx, W, phi) -> None:
     band = np.abs(phil) < 0.9
     w, V = sla.eig(Sl, Shl)
     order = np.argsort(w.real)
+    def asm(form):
+        M = step.space.matrix(fem.form(form * ufl.dx), step.system.bcs).createSubMatrix(fl, fl)
+        return csr(M.createSubMatrix(ipl, ipl)).toarray()[np.ix_(il, il)]
+
+    _, _, _, _, _, lam = ufl.TrialFunctions(W)
+    _, _, _, _, _, wt = ufl.TestFunctions(W)
+    eps, ph = cfg.interface.eps_phi, cfg.physics
+    mu, z = E.mu(phi, ph.mu_ratio), E.zeta(phi, eps)
+    C = asm(ph.xi * eps**2 * phi**2 * ufl.inner(ufl.grad(lam), ufl.grad(wt)))
+    M = asm(z**2 * lam * wt / mu)
+    K = asm(eps**2 * z**2 * ufl.inner(P(phi) * ufl.grad(lam), ufl.grad(wt)) / mu)
+    pinned = [i for i in range(Shl.shape[0]) if np.count_nonzero(Shl[i]) == 1]
+    for c, theta in ((1.0, 0.3), (4.0, 0.3), (4.0, 1.0)):
+        H = -(C + theta * half_order(M, K, c))
+        for i in pinned:
+            H[i, :], H[:, i], H[i, i] = 0.0, 0.0, Shl[i, i]
+        ev = np.sort(sla.eigvals(Sl, H).real)
+        print(f"  lam after p, half-order candidate (c = {c:g}, theta = {theta:g}): condition {ev[-1] / ev[0]:.3g}, "
+              f"eigenvalues in [{ev[0]:.3g}, {ev[-1]:.3g}]")
+    ev = np.sort(sla.eigvals(Sl, Shl).real)
+    print(f"  lam after p, the candidate above: condition {ev[-1] / ev[0]:.3g}")
     print(f"  lam dofs in the band |phi| < 0.9: {band.sum()} of {band.size}; the slowest lam modes:")
     for k in order[:6]:
         e = np.abs(V[:, k].real) ** 2
         e /= e.sum()
         print(f"    eigenvalue {w[k].real:.4f}: share in the band {e[band].sum():.2f}")
+
+
+def half_order(M, K, c):
+    """G = M V f(x) Vᵀ M on the band dofs (K v = x M v, Vᵀ M V = I), f(x) = √(cx)/(1 + √(cx)):
+    ~ √c·ε|k| M for a tension wave of wavenumber k ≪ 1/ε along the membrane, ~ M for k ≫ 1/ε
+    (dense; an analysis tool, not a preconditioner)."""
+    import scipy.linalg as sla
+    band = np.nonzero(np.diag(M) > 1e-6 * np.diag(M).max())[0]
+    Mb, Kb = M[np.ix_(band, band)], K[np.ix_(band, band)]
+    x, V = sla.eigh(Kb, Mb)
+    r = np.sqrt(c * np.maximum(x, 0.0))
+    MV = Mb @ V
+    G = np.zeros_like(M)
+    G[np.ix_(band, band)] = MV @ np.diag(r / (1 + r)) @ MV.T
+    return G
 
 
 if __name__ == "__main__":
