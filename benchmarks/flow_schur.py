@@ -39,18 +39,25 @@ from femvesicle.forms.fluid import P
 from femvesicle.solvers import field_index_sets
 
 
-def candidate(name, W, phi, phys, eps, dim):
-    """The form −Ŝ (positive) of a candidate, on the trial/test functions of W."""
+def schur_terms(W, phi, phys, eps):
+    """The (p̂, λ̂) forms the candidates are built from, on the trial/test functions of W:
+    M_p/μ, M_{ζ²}/μ, M_ζ-cross/μ, C = ξε²∫φ²∇λ̂·∇w and K_Γ = ε²∫ζ²P∇λ̂·∇w/μ."""
     _, p, _, _, _, lam = ufl.TrialFunctions(W)
     _, q, _, _, _, w = ufl.TestFunctions(W)
     mu, z = E.mu(phi, phys.mu_ratio), E.zeta(phi, eps)
-    C = phys.xi * eps**2 * phi**2 * ufl.inner(ufl.grad(lam), ufl.grad(w))
-    Mp, Ml = p * q / mu, z**2 * lam * w / mu
+    return {"Mp": p * q / mu, "Ml": z**2 * lam * w / mu, "X": z * (p * w + lam * q) / mu,
+            "C": phys.xi * eps**2 * phi**2 * ufl.inner(ufl.grad(lam), ufl.grad(w)),
+            "K": eps**2 * z**2 * ufl.inner(P(phi) * ufl.grad(lam), ufl.grad(w)) / mu}
+
+
+def candidate(name, terms, dim):
+    """The form −Ŝ (positive) of a candidate."""
+    Mp, Ml, C = terms["Mp"], terms["Ml"], terms["C"]
     if name == "diag":
         return Mp + Ml + C
     if name == "coupled":
         a = (dim - 1) / dim
-        return Mp + a * Ml + a * z * (p * w + lam * q) / mu + C
+        return Mp + a * Ml + a * terms["X"] + C
     if name.startswith("sc"):
         return Mp + float(name[2:]) * Ml + C
     raise SystemExit(f"unknown candidate {name!r}")
@@ -84,8 +91,9 @@ def main() -> None:
     Jf = s.A.createSubMatrix(fl, fl)
     bf = s.b.getSubVector(fl).copy()
     iu, ipl = IS(np.searchsorted(flow, idx(("u",)))), IS(np.searchsorted(flow, idx(("p", "lam"))))
-    form = candidate(a.cand, step.W, st.phi, cfg.physics, cfg.interface.eps_phi, a.dim)
-    Shat = step.space.matrix(fem.form(-form * ufl.dx), s.bcs).createSubMatrix(fl, fl).createSubMatrix(ipl, ipl)
+    terms = schur_terms(step.W, st.phi, cfg.physics, cfg.interface.eps_phi)
+    Shat = step.space.matrix(fem.form(-candidate(a.cand, terms, a.dim) * ufl.dx), s.bcs)
+    Shat = Shat.createSubMatrix(fl, fl).createSubMatrix(ipl, ipl)
     print(f"{a.dim}D h = {a.h}, eps = {a.eps}, dt = {a.dt}, candidate {a.cand}: flow block {Jf.getSize()[0]} dofs, "
           f"(p, lam) {Shat.getSize()[0]}")
 
@@ -115,14 +123,13 @@ def main() -> None:
     print(f"  FGMRES: reason {ksp.getConvergedReason()}, {ksp.getIterationNumber()} iterations, "
           f"{time.perf_counter() - t0:.1f} s (A: {'BoomerAMG' if a.u_amg else 'LU'})")
     if a.eig:
-        spectrum(Jf, iu, ipl, Shat, idx, step, fl, cfg)
+        spectrum(Jf, iu, ipl, Shat, idx, step, fl, terms)
 
 
-def spectrum(Jf, iu, ipl, Shat, idx, step, fl, cfg) -> None:
+def spectrum(Jf, iu, ipl, Shat, idx, step, fl, terms) -> None:
     """Dense S = J_plam − B A⁻¹ Bᵀ and the spectra of Ŝ⁻¹S (all, p̂ part, λ̂ after p̂), and for
     λ̂ after p̂ the dense half-order candidate C + θ M^{1/2} f(M^{-1/2} K_Γ M^{-1/2}) M^{1/2}
     (``half_order``)."""
-    W, phi = step.W, step.state.phi
     import scipy.linalg as sla
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
@@ -131,54 +138,44 @@ def spectrum(Jf, iu, ipl, Shat, idx, step, fl, cfg) -> None:
         ai, aj, av = M.getValuesCSR()
         return sp.csr_matrix((av, aj, ai), shape=M.getSize())
 
+    def show(label, ev):
+        ev = np.sort(ev.real)
+        print(f"  {label}: eigenvalues of Shat^-1 S in [{ev[0]:.3g}, {ev[-1]:.3g}] (condition {ev[-1] / ev[0]:.3g}); "
+              f"percentiles 1, 5, 50, 95, 99: " + ", ".join(f"{v:.3g}" for v in np.percentile(ev, [1, 5, 50, 95, 99])))
+
     A, Bt, B = (csr(Jf.createSubMatrix(r, c)) for r, c in ((iu, iu), (iu, ipl), (ipl, iu)))
     S = csr(Jf.createSubMatrix(ipl, ipl)).toarray() - B @ spla.splu(A.tocsc()).solve(Bt.toarray())
     Sh = csr(Shat).toarray()
     pl = idx(("p", "lam"))
     ip, il = np.searchsorted(pl, idx(("p",))), np.searchsorted(pl, idx(("lam",)))
-
-    def show(label, X, Y):
-        ev = np.sort(sla.eigvals(X, Y).real)
-        print(f"  {label}: eigenvalues of Shat^-1 S in [{ev[0]:.3g}, {ev[-1]:.3g}]; "
-              f"percentiles 1, 5, 50, 95, 99: " + ", ".join(f"{v:.3g}" for v in np.percentile(ev, [1, 5, 50, 95, 99])))
-
-    show("(p, lam)", S, Sh)
+    show("(p, lam)", sla.eigvals(S, Sh))
     Spp = S[np.ix_(ip, ip)]
-    show("p alone", Spp, Sh[np.ix_(ip, ip)])
+    show("p alone", sla.eigvals(Spp, Sh[np.ix_(ip, ip)]))
     Sl = S[np.ix_(il, il)] - S[np.ix_(il, ip)] @ np.linalg.solve(Spp, S[np.ix_(ip, il)])
     Shl = Sh[np.ix_(il, il)]
-    show("lam after p", Sl, Shl)
-    V5, m5 = W.sub(FIELDS.index("lam")).collapse()
-    f5 = fem.Function(V5)
-    f5.interpolate(phi)
-    where = {int(g): i for i, g in enumerate(m5)}
-    phil = np.array([f5.x.array[where[int(pl[i])]] for i in il])
-    band = np.abs(phil) < 0.9
     w, V = sla.eig(Sl, Shl)
-    order = np.argsort(w.real)
-    def asm(form):
+    show("lam after p", w)
+
+    def asm(form):  # on the λ̂ dofs, with the step's periodic constraint and pins
         M = step.space.matrix(fem.form(form * ufl.dx), step.system.bcs).createSubMatrix(fl, fl)
         return csr(M.createSubMatrix(ipl, ipl)).toarray()[np.ix_(il, il)]
 
-    _, _, _, _, _, lam = ufl.TrialFunctions(W)
-    _, _, _, _, _, wt = ufl.TestFunctions(W)
-    eps, ph = cfg.interface.eps_phi, cfg.physics
-    mu, z = E.mu(phi, ph.mu_ratio), E.zeta(phi, eps)
-    C = asm(ph.xi * eps**2 * phi**2 * ufl.inner(ufl.grad(lam), ufl.grad(wt)))
-    M = asm(z**2 * lam * wt / mu)
-    K = asm(eps**2 * z**2 * ufl.inner(P(phi) * ufl.grad(lam), ufl.grad(wt)) / mu)
+    C, M, K = asm(terms["C"]), asm(terms["Ml"]), asm(terms["K"])
     pinned = [i for i in range(Shl.shape[0]) if np.count_nonzero(Shl[i]) == 1]
     for c, theta in ((1.0, 0.3), (4.0, 0.3), (4.0, 1.0)):
         H = -(C + theta * half_order(M, K, c))
         for i in pinned:
             H[i, :], H[:, i], H[i, i] = 0.0, 0.0, Shl[i, i]
-        ev = np.sort(sla.eigvals(Sl, H).real)
-        print(f"  lam after p, half-order candidate (c = {c:g}, theta = {theta:g}): condition {ev[-1] / ev[0]:.3g}, "
-              f"eigenvalues in [{ev[0]:.3g}, {ev[-1]:.3g}]")
-    ev = np.sort(sla.eigvals(Sl, Shl).real)
-    print(f"  lam after p, the candidate above: condition {ev[-1] / ev[0]:.3g}")
+        show(f"lam after p, half-order candidate (c = {c:g}, theta = {theta:g})", sla.eigvals(Sl, H))
+
+    W = step.W
+    V5, m5 = W.sub(FIELDS.index("lam")).collapse()
+    f5 = fem.Function(V5)
+    f5.interpolate(step.state.phi)
+    where = {int(g): i for i, g in enumerate(m5)}
+    band = np.abs(np.array([f5.x.array[where[int(pl[i])]] for i in il])) < 0.9
     print(f"  lam dofs in the band |phi| < 0.9: {band.sum()} of {band.size}; the slowest lam modes:")
-    for k in order[:6]:
+    for k in np.argsort(w.real)[:6]:
         e = np.abs(V[:, k].real) ** 2
         e /= e.sum()
         print(f"    eigenvalue {w[k].real:.4f}: share in the band {e[band].sum():.2f}")
