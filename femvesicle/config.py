@@ -170,16 +170,19 @@ class SolverConfig:
     membrane: str = key("direct", "membrane step (φ, ω, g): direct (MUMPS LU every step) or iterative (GMRES "
                         "preconditioned by a kept MUMPS LU, refactored when GMRES needs many iterations)",
                         choices=("direct", "iterative"))
-    composition: str = key("direct", "composition step (c, ω_c): direct (MUMPS LU every step) or iterative (GMRES "
-                           "preconditioned by the MUMPS LU of an earlier step)", choices=("direct", "iterative"))
+    composition: str = key("direct", "composition step (c, ω_c) of the split scheme and of fixed-membrane runs: "
+                           "direct (MUMPS LU every step) or iterative (GMRES preconditioned by the MUMPS LU of an "
+                           "earlier step); the implicit coupling has c, ω_c in its own system",
+                           choices=("direct", "iterative"))
     pressure_update: str = key("incremental", "incremental: the paper's p += p̃; rotational: docs/fluid.md (the shear "
                                "configurations use it, docs/coupled.md)", choices=("incremental", "rotational"))
     fluid: str = key("iterative", "tentative velocity. iterative: CG + one BoomerAMG V-cycle per velocity component, "
                      "scales to 3D (docs/fluid.md); direct: one MUMPS factorization reused while the matrix is "
                      "constant, the cheaper choice in 2D", choices=("iterative", "direct"))
     coupling: str = key("split", "split: the paper's four steps, membrane force and transport explicit (Δt bounded "
-                        "by the capillary and bending limits, docs/coupled.md); implicit: membrane and flow in one "
-                        "linear system per step, energy-stable for any Δt (docs/coupled.md)",
+                        "by the capillary and bending limits, docs/coupled.md); implicit: membrane, flow and "
+                        "composition in one nonlinear system per step (Newton), energy-stable for any Δt "
+                        "(docs/implicit.md)",
                         choices=("split", "implicit"))
     coupled: str = key("iterative", "coupling = implicit: iterative (GMRES preconditioned by a kept MUMPS LU, "
                        "refactored when GMRES needs many iterations) or direct (MUMPS LU every step)",

@@ -1,11 +1,11 @@
-"""``solver.coupling = "implicit"``: the membrane and the flow in one system per step
-(forms.coupled), then the composition step with the new velocity.
+"""``solver.coupling = "implicit"``: the membrane, the flow and the composition in one
+system per step (forms.coupled).
 
-    (u, p, φ, ω, g, λ)ⁿ⁺¹   backward Euler, Newton with the exact Jacobian
-                            (``ufl.derivative``), ≤ solver.newton_max iterations
-                            until max |δφ| ≤ solver.newton_tol, or the error
-                            estimated from the contraction is (``newton_error``)
-    (c, ω_c)ⁿ⁺¹             CompositionStep, advected by uⁿ⁺¹, with ζ(φⁿ⁺¹), ωⁿ⁺¹
+    (u, p, φ, ω, g, λ, c, ω_c, b̃)ⁿ⁺¹   backward Euler, Newton with the exact Jacobian
+                                    (``ufl.derivative``), ≤ solver.newton_max iterations
+                                    until max(|δφ|, |δc|) ≤ solver.newton_tol, or the
+                                    error estimated from the contraction is
+                                    (``newton_error``)
 
 The first step of a run may take 3 × newton_max iterations: it starts from the
 analytic profile, not from a solution of the scheme, and the area multiplier swings
@@ -40,9 +40,12 @@ tension, held by the pin, the global part of the area being τ_S's.
 
 Solver (``solver.coupled``): "iterative" (default) = GMRES preconditioned by a
 MUMPS LU of an earlier Jacobian, kept over iterations and steps and refactored when
-GMRES needs more than ``refactor_its`` iterations; "direct" = MUMPS every
+GMRES needs more than ``refactor_its`` (8) iterations; "direct" = MUMPS every
 iteration. Options prefix ``coupled_``; the fieldsplit names are forms.coupled.FIELDS
-(index sets per field).
+(index sets per field). Why 8: with c, ω_c, b̃ in the system the LU has 72 % more
+entries (shear_2d: 11.0·10⁶ against 6.4·10⁶), so each GMRES iteration costs more; at
+Δt = 0.01 on shear_2d (h = 0.1) a step took 1.14 s with 8, 1.56 s with 15, 2.36 s with
+30, 1.30 s with 4; at h = 0.05, 3.91 s with 8 and 3.95 s with 15.
 """
 from __future__ import annotations
 
@@ -56,7 +59,6 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 from femvesicle.boundary import Box, ConstrainedSpace, _wall_dofs, periodic_mpc, shear_profile, wall_tags
-from femvesicle.composition import CompositionStep
 from femvesicle.fluid import default_gamma
 from femvesicle.forms import coupled as forms
 from femvesicle.forms import energy as E
@@ -110,16 +112,15 @@ def pin(W, i: int, point) -> fem.DirichletBC:
 class ImplicitCoupled:
     """The coupled stepper with solver.coupling = "implicit" (module docstring).
 
-    Reads and writes the State's u, p, φ, ω, g, λ (p and λ in the paper's units,
-    p = p̂/Re, λ = λ̂/Re), then c, ω_c by the composition step."""
+    Reads and writes the State's u, p, φ, ω, g, λ, c, ω_c (p and λ in the paper's
+    units, p = p̂/Re, λ = λ̂/Re); b̃'s first guess each step is the projection of b̃ⁿ."""
 
-    W: fem.FunctionSpace  # P2ᵈ × P1 × Pk⁴ (u, p̂, φ, ω, g, λ̂)
+    W: fem.FunctionSpace  # P2ᵈ × P1 × Pk⁷ (u, p̂, φ, ω, g, λ̂, c, ω_c, b̃)
     w: fem.Function  # the Newton iterate
     system: LinearSystem  # J δw = −F (forms.coupled), prefix coupled_
-    composition: CompositionStep
     tau_S: float  # the area multiplier (0 with solver.area = "penalty")
 
-    def __init__(self, state, cfg, refactor_its: int = 15):
+    def __init__(self, state, cfg, refactor_its: int = 8):
         if not np.isfinite(state.S0):
             raise ValueError("ImplicitCoupled: State.S0 (the reference area) is not set")
         self.state, self.cfg = state, cfg
@@ -138,12 +139,14 @@ class ImplicitCoupled:
         self._wall_bc = fem.dirichletbc(self.u_wall, walls, W.sub(0))
         mpc = None
         if is_periodic(cfg):
-            subs = [W.sub(0).sub(j) for j in range(dim)] + [W.sub(k) for k in range(1, 6)]
+            subs = [W.sub(0).sub(j) for j in range(dim)] + [W.sub(k) for k in range(1, len(forms.FIELDS))]
             mpc = periodic_mpc(W, box, bcs, subspaces=subs)
         self.space = ConstrainedSpace(W, mpc)
 
         self.dt = fem.Constant(mesh, PETSc.ScalarType(cfg.time.first_dt))
         self.tau = fem.Constant(mesh, PETSc.ScalarType(0.0))  # the penalty's tension + τ_S
+        self.delta = fem.Constant(mesh, PETSc.ScalarType(i.delta_zeta))
+        # b̃ⁿ projected: the first guess of b̃ (a function of the State, so a resumed run starts alike)
         self._b = Projector(phase_space(state.V, cfg), lambda v: b_expression(state.c, state.omega_c, p, i.eps_c) * v,
                             "coupled_b_")
         self.p_hat = fem.Function(state.Vp, name="p_hat")
@@ -151,14 +154,16 @@ class ImplicitCoupled:
         self.p_hat.x.array[:] = p.Re * state.p.x.array
         self.lam_hat.x.array[:] = p.Re * state.lam.x.array
         self.w = fem.Function(W, name="coupled_iterate")
-        F = forms.coupled_residual(W, self.w, state, self._b.out, self.tau, self.dt, p, i.eps_phi,
+        F = forms.coupled_residual(W, self.w, state, self.tau, self.dt, p, i.eps_phi, i.eps_c, self.delta,
                                    qdeg=quadrature_degree(state.degree) or 2 * state.degree + 4,
-                                   u_inflow=None if mpc is not None else self.u_wall)
+                                   u_inflow=None if mpc is not None else self.u_wall, degree=state.degree)
         J = ufl.derivative(F, self.w, ufl.TrialFunction(W))
         iterative = cfg.solver.coupled == "iterative"
         self.system = LinearSystem(
             fem.form(J), fem.form(-F), self.space, PREFIX, ITERATIVE if iterative else DIRECT, bcs=bcs,
-            fields=(state.u, self.p_hat, state.phi, state.omega, state.g, self.lam_hat), splits=forms.FIELDS,
+            fields=(state.u, self.p_hat, state.phi, state.omega, state.g, self.lam_hat, state.c, state.omega_c,
+                    self._b.out),
+            splits=forms.FIELDS,
             lag={"max_age": 10**9, "max_its": refactor_its} if iterative else None)
         self.newton_max, self.newton_tol = cfg.solver.newton_max, cfg.solver.newton_tol
         self.newton_its = 0
@@ -178,9 +183,8 @@ class ImplicitCoupled:
         self._S = fem.form(E.zeta(state.phi, i.eps_phi) * ufl.dx(domain=mesh))
         self._p_integral = fem.form(self.p_hat * ufl.dx(domain=mesh))
         self._volume = mesh.comm.allreduce(fem.assemble_scalar(fem.form(1.0 * ufl.dx(domain=mesh))), op=MPI.SUM)
-        self.composition = CompositionStep(state, cfg)
         n = W.dofmap.index_map.size_global
-        log.info("coupling: implicit, (u, p, phi, omega, g, lambda) in one system of %d dofs (%s, up to %d Newton "
+        log.info("coupling: implicit, (u, p, phi, omega, g, lambda, c, omega_c, b) in one system of %d dofs (%s, up to %d Newton "
                  "iterations), area %s", n, cfg.solver.coupled, self.newton_max, cfg.solver.area)
 
     def _sum(self, form) -> float:
@@ -196,12 +200,12 @@ class ImplicitCoupled:
         t0 = time.perf_counter()
         s, sys, Re = self.state, self.system, self.cfg.physics.Re
         self.dt.value = dt
-        tau_pen = E.area_tension(self.area(), s.S0, self.cfg.physics.M_s)
         self._b()
+        tau_pen = E.area_tension(self.area(), s.S0, self.cfg.physics.M_s)
         sys.gather(self.w)  # the iterate starts at the State (u on the walls: the wall velocity)
         fem.set_bc(self.w.vector, [self._wall_bc])
         self.w.x.scatter_forward()
-        phi_map = sys._maps[forms.FIELDS.index("phi")]
+        maps = np.concatenate([sys._maps[forms.FIELDS.index(n)] for n in ("phi", "c")])
         tau_S = self.tau_S
         rec = Record()
         # the first step of a run starts from the analytic profile, not a solution of the
@@ -213,10 +217,10 @@ class ImplicitCoupled:
             rec = rec + self._newton_step()
             if self.multiplier:
                 tau_S += self._d_tau
-            change = s.comm.allreduce(float(np.abs(sys.w.x.array[phi_map]).max()), op=MPI.MAX)
+            change = s.comm.allreduce(float(np.abs(sys.w.x.array[maps]).max()), op=MPI.MAX)
             self.w.x.array[:] += sys.w.x.array
             remaining = newton_error(change, previous)
-            log.debug("coupled Newton %d: max |dphi| %.3e (remaining error ~%.1e), tau_S %.6g",
+            log.debug("coupled Newton %d: max |dphi|, |dc| %.3e (remaining error ~%.1e), tau_S %.6g",
                       k + 1, change, remaining, tau_S)
             if min(change, remaining) <= self.newton_tol:
                 break
@@ -224,7 +228,7 @@ class ImplicitCoupled:
         else:
             if self.newton_max > 1:
                 raise SolverError(f"coupled step: Newton did not converge in {n_max} iterations "
-                                  f"(last change of phi {change:.3g} > solver.newton_tol = {self.newton_tol:g}) "
+                                  f"(last change of phi or c {change:.3g} > solver.newton_tol = {self.newton_tol:g}) "
                                   f"at t = {s.t:.6g}, dt = {dt:g}; reduce time.dt")
         self.newton_its, self.tau_S = k + 1, tau_S
         if not s.comm.allreduce(bool(np.isfinite(self.w.x.array).all()), op=MPI.LAND):
@@ -233,7 +237,6 @@ class ImplicitCoupled:
         mean = self._sum(self._p_integral) / self._volume
         s.p.x.array[:] = (self.p_hat.x.array - mean) / Re
         s.lam.x.array[:] = self.lam_hat.x.array / Re
-        rec = rec + self.composition.advance(dt)
         rec.seconds = time.perf_counter() - t0
         return rec
 
@@ -262,12 +265,11 @@ class ImplicitCoupled:
 
     def history(self) -> list[fem.Function]:
         """Functions beyond the State that the next step reads (for snapshots and checkpoints)."""
-        return [self.p_hat, self.lam_hat, self.composition.phi_n]
+        return [self.p_hat, self.lam_hat]
 
     def destroy(self) -> None:
         self.system.destroy()
         self._b.destroy()
-        self.composition.destroy()
         if self.multiplier:
             self._e.destroy()
             self._b0.destroy()

@@ -34,6 +34,13 @@ def integral(st, expr) -> float:
     return COMM.allreduce(fem.assemble_scalar(fem.form(expr * ufl.dx(domain=st.mesh))), op=MPI.SUM)
 
 
+def surface_mass(st, cfg):
+    """ζ(φ)c: its integral is what the composition rows conserve."""
+    from femvesicle.forms.energy import zeta
+
+    return zeta(st.phi, cfg.interface.eps_phi) * st.c
+
+
 def block(A, rows, cols):
     return A.createSubMatrix(rows, cols)
 
@@ -54,12 +61,12 @@ def field_is(W, name):
 @pytest.mark.parametrize("boundary", ["box_shear", "walls_periodic"])
 def test_coupling_blocks_cancel_in_the_energy_law(boundary):
     """The φ transport by u and the membrane force on u are one form with its arguments
-    exchanged: in the Jacobian A_φu = −Δt A_ugᵀ exactly (the φ row is multiplied by Δt),
-    and the λ column of the momentum is the transpose of the λ row's u part: A_uλ = A_λuᵀ."""
+    exchanged: in the Jacobian A_φu = −Δt A_ugᵀ exactly (the φ row is multiplied by Δt);
+    so are the c transport and the composition force: A_cu = −Δt A_uω_cᵀ; and the λ
+    column of the momentum is the transpose of the λ row's u part: A_uλ = A_λuᵀ."""
     cfg, st, step = coupled(["physics.flow='shear'", f"physics.boundary='{boundary}'"])
     dt = 0.02
     step.dt.value = dt
-    step._b()
     step.system.gather(step.w)  # the Jacobian at the State
     step.system.assemble_matrix()
     A, W = step.system.A, step.W
@@ -71,6 +78,15 @@ def test_coupling_blocks_cancel_in_the_energy_law(boundary):
     D.scale(-dt)
     D.axpy(-1.0, A_phiu)
     assert D.norm() <= 1e-12 * A_phiu.norm(), D.norm() / A_phiu.norm()
+    (ic, Vc), (iwc, Vwc) = (field_is(W, n) for n in ("c", "omega_c"))
+    assert np.allclose(Vc.tabulate_dof_coordinates(), Vwc.tabulate_dof_coordinates())
+    A_cu, A_uwc = block(A, ic, iu), block(A, iu, iwc)
+    assert A_cu.norm() > 0
+    D = A_uwc.copy()
+    D.transpose()
+    D.scale(-dt)
+    D.axpy(-1.0, A_cu)
+    assert D.norm() <= 1e-12 * A_cu.norm(), D.norm() / A_cu.norm()
     A_ulam, A_lamu = block(A, iu, ilam), block(A, ilam, iu)
     D = A_lamu.copy()
     D.transpose()
@@ -84,13 +100,13 @@ def test_coupling_blocks_cancel_in_the_energy_law(boundary):
 def test_quiescent_energy_never_increases(Ca, dt):
     """Walls at rest: F (diagnostics' E_total) is non-increasing at every step at Δt far
     above the split scheme's capillary limit (0.5 h/Cs = 1.9e-3 here) and at a Ca where its
-    bending limit is far lower still; ∫φ is conserved and the area held. ω starts as the
+    bending limit is far lower still; ∫φ and ∫ζ(φ)c are conserved and the area held. ω starts as the
     discrete one of φ⁰ (the L² projection): the analytic initial ω (initial.set_omega's
     default) has a different bending energy (+7 % here), which the first step replaces."""
     cfg, st, step = coupled(["physics.flow='quiescent'", f"physics.Ca={Ca}"])
     set_omega(st, cfg, method="projection")
     energy = EnergyMonitor(st, cfg)
-    phi0, S0 = integral(st, st.phi), st.S0
+    phi0, S0, m0 = integral(st, st.phi), st.S0, integral(st, surface_mass(st, cfg))
     F = [energy()]
     for _ in range(6):
         step.advance(dt)
@@ -98,6 +114,9 @@ def test_quiescent_energy_never_increases(Ca, dt):
     F = np.array(F)
     assert np.diff(F).max() <= 1e-12 * abs(F[0]), np.diff(F)
     assert abs(integral(st, st.phi) - phi0) <= 1e-10 * abs(phi0)
+    # ∫ζ(φ)c is not linear in (φ, c): a Newton update keeps it to first order, and the
+    # quadratic remainder of the last one stays (3.6e-10 here, at newton_tol 1e-6)
+    assert abs(integral(st, surface_mass(st, cfg)) - m0) <= 1e-8 * abs(m0)
     assert abs(step.area() / S0 - 1) < 1e-5
     step.destroy()
 
@@ -183,12 +202,13 @@ def test_coupled_step_p2_and_3d(dim, degree):
         "mesh.band_width=0.25", "solver.coupling='implicit'", "solver.coupled='direct'"]
     cfg, st, _ = setup(over + ["physics.flow='shear'", "physics.boundary='walls_periodic'"])
     step = ImplicitCoupled(st, cfg)
-    phi0 = integral(st, st.phi)
+    phi0, m0 = integral(st, st.phi), integral(st, surface_mass(st, cfg))
     for dt in ((0.02,) if dim == 2 else (1e-5, 1e-3)):
         step.advance(dt)  # (the composition step counts state.step: the second is no initial layer)
         assert step.newton_its < cfg.solver.newton_max
     assert abs(step.area() / st.S0 - 1) < 1e-8
     assert abs(integral(st, st.phi) - phi0) <= 1e-9 * abs(phi0)
+    assert abs(integral(st, surface_mass(st, cfg)) - m0) <= 1e-8 * abs(m0)  # to Newton's tolerance
     step.destroy()
 
 
