@@ -6,7 +6,7 @@
 Assembles the Jacobian of the first Newton iteration (from the initial state) on
 a shear box (walls_periodic; 3D: the small box of tests/test_coupled.py) and
 solves J x = −F with FGMRES (rtol 10⁻¹⁰) preconditioned by a multiplicative
-fieldsplit over two groups of forms.coupled.FIELDS: membrane (φ, ω, g) and flow
+fieldsplit over two groups of forms.coupled.FIELDS: membrane (φ, ω, g, c, ω_c, b̃) and flow
 (u, p̂, λ̂), ``--order`` first. Each group: MUMPS LU; ``--flow schur-amg`` makes
 the flow group one application of a Schur fieldsplit (u | p̂, λ̂) with
 BoomerAMG on u and ``selfp`` + Jacobi on the Schur complement (options of the
@@ -31,7 +31,7 @@ from femvesicle.initial import initial_state
 from femvesicle.meshes.box import mesh_from_config
 from femvesicle.solvers import field_index_sets
 
-MEMBRANE, FLOW = ("phi", "omega", "g"), ("u", "p", "lam")
+MEMBRANE, FLOW = ("phi", "omega", "g", "c", "omega_c", "b"), ("u", "p", "lam")
 SCHUR_AMG = {"ksp_type": "preonly", "pc_fieldsplit_type": "schur", "pc_fieldsplit_schur_precondition": "selfp",
              "pc_fieldsplit_schur_fact_type": "upper", "fieldsplit_u_ksp_type": "preonly",
              "fieldsplit_u_pc_type": "hypre", "fieldsplit_plam_ksp_type": "preonly",

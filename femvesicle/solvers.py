@@ -106,6 +106,31 @@ def solve(ksp: PETSc.KSP, b: PETSc.Vec, x: PETSc.Vec, what: str) -> int:
     return ksp.getIterationNumber()
 
 
+#: MUMPS INFOG(1) values that say a work array was too small (raising ICNTL(14) helps)
+MUMPS_WORKSPACE = (-8, -9, -11, -12, -14, -15, -17, -20)
+
+
+def _factor_info(ksp: PETSc.KSP) -> tuple[int | None, str]:
+    """(MUMPS INFOG(1), a description) of a failed factorization; (None, ...) without MUMPS."""
+    try:
+        F = ksp.getPC().getFactorMatrix()
+        code = int(F.getMumpsInfog(1))
+        return code, f"MUMPS INFOG(1) = {code}, INFOG(2) = {F.getMumpsInfog(2)}"
+    except Exception:  # not a MUMPS factorization
+        return None, f"PC type {ksp.getPC().getType()}"
+
+
+def _raise_workspace(prefix: str) -> int:
+    """Double MUMPS's workspace relaxation ICNTL(14) for the KSPs of ``prefix`` (kept as a
+    default of ours, make_ksp); returns the new value."""
+    opts, key = PETSc.Options(), "mat_mumps_icntl_14"
+    new = 2 * opts.getInt(prefix + key, 20)
+    opts.setValue(prefix + key, new)
+    if (prefix, key) in _DEFAULTED:
+        _DEFAULTED[(prefix, key)] = opts.getString(prefix + key)
+    return new
+
+
 class _Componentwise:
     """y = (I_bs ⊗ M_s) x on interleaved (blocked) vectors, M_s one scalar block."""
 
@@ -343,7 +368,8 @@ class LinearSystem:
         Raises SolverError; ``fields`` are untouched either way."""
         t0 = time.perf_counter()
         builds = self.lag.setups
-        for retry in (False, True):
+        fresh_analysis = False
+        for attempt in range(3):
             if guess == "zero":
                 with self.x.localForm() as loc:
                     loc.set(0.0)
@@ -359,11 +385,27 @@ class LinearSystem:
                 if self.guess == "previous":  # a failed Krylov solve leaves garbage in x
                     with self.x.localForm() as loc:
                         loc.set(0.0)
-                if retry or not self.lag.reused:
-                    raise
-                logging.getLogger("femvesicle").info("%s: failed with a lagged preconditioner, "
-                                                     "rebuilding it", what)
-                self.lag.force()
+                if self.lag.reused and attempt == 0:
+                    logging.getLogger("femvesicle").info("%s: failed with a lagged preconditioner, "
+                                                         "rebuilding it", what)
+                    self.lag.force()
+                    continue
+                if self.ksp.getConvergedReason() == PETSc.KSP.ConvergedReason.DIVERGED_PCSETUP_FAILED \
+                        and not fresh_analysis:
+                    # a factorization reuses the symbolic analysis (ordering, scaling) of the
+                    # first matrix of this pattern; once the values have moved far from it the
+                    # numerical factorization can fail where a fresh analysis succeeds (measured:
+                    # Cn = 8 at t = 2.66, docs/implicit.md)
+                    code, info = _factor_info(self.ksp)
+                    more = ""
+                    if code in MUMPS_WORKSPACE:
+                        more = f", with ICNTL(14) = {_raise_workspace(self.ksp.getOptionsPrefix())}"
+                    logging.getLogger("femvesicle").info("%s: the preconditioner failed to build (%s); "
+                                                         "redoing its analysis%s", what, info, more)
+                    self._reset_pc()
+                    fresh_analysis = True
+                    continue
+                raise
         self.lag.record(its)
         self.space.finish(self.x)
         if self.x is not self.w.vector:
@@ -375,6 +417,15 @@ class LinearSystem:
         self.last = Record(its, self.lag.setups - builds, time.perf_counter() - t0)
         self.total = self.total + self.last
         return self.last
+
+    def _reset_pc(self) -> None:
+        """Free the preconditioner (a factorization: its symbolic analysis too), keeping
+        its type and options; the next solve builds it from the current matrix."""
+        A, P = self.ksp.getOperators()
+        self.ksp.getPC().reset()
+        self.ksp.setOperators(A, P)
+        self.lag.force()
+        self.lag._state = None  # a build, even of the same matrix
 
     def gather(self, w: fem.Function | None = None) -> None:
         """``fields`` into w (default: the work Function ``self.w``)."""

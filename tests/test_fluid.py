@@ -620,3 +620,28 @@ def test_componentwise_mass_product():
     for v in (x, y, z):
         v.destroy()
     fl.destroy()
+
+
+def test_failed_factorization_redone_from_a_fresh_analysis(caplog):
+    """A factorization that fails to build (DIVERGED_PCSETUP_FAILED) is redone once from a
+    fresh symbolic analysis (the PC reset), with MUMPS's workspace doubled when INFOG(1)
+    says it was too small; failing again it is an error naming the KSP. Here the second
+    field has no rows at all (structurally singular), so both builds fail."""
+    import logging
+
+    from femvesicle.boundary import ConstrainedSpace
+    from femvesicle.solvers import DIRECT, LinearSystem
+
+    msh = mesh.create_unit_square(MPI.COMM_WORLD, 4, 4)
+    P1 = ufl.FiniteElement("Lagrange", msh.ufl_cell(), 1)
+    W = fem.FunctionSpace(msh, ufl.MixedElement([P1, P1]))
+    (u, _), (v, _) = ufl.TrialFunctions(W), ufl.TestFunctions(W)
+    a, L = fem.form(u * v * ufl.dx), fem.form(v * ufl.dx)
+    sys = LinearSystem(a, L, ConstrainedSpace(W), "singular_test_", dict(DIRECT, mat_mumps_icntl_24=0),
+                       constant=True)
+    sys.assemble_rhs()
+    with caplog.at_level(logging.INFO, logger="femvesicle"), pytest.raises(SolverError, match="singular_test_"):
+        sys.solve("singular test")
+    assert "redoing its analysis" in caplog.text and "MUMPS INFOG(1) = " in caplog.text
+    assert sys.lag.setups == 2  # the first build and the one after the reset
+    sys.destroy()

@@ -222,6 +222,9 @@ def test_example_sweep_files_load():
         assert sorted((p.cfg.vesicle.axes[1], p.cfg.composition.a_ld, p.cfg.physics.Cn) for p in v2.points) == [
             (0.25, 0.5, 8.0), (0.35, 0.6, 2.0), (0.7, 0.7, 0.2)]
         assert all(p.cfg.physics.Ca == 36 and p.cfg.mesh.dim == 2 for p in v2.points)
+        # the profile-tail reset only for the tank-treading d2 = 0.7 (docs/paper_cases.md)
+        assert {p.cfg.vesicle.axes[1]: p.cfg.interface.reinit_every for p in v2.points} == {0.7: 0.05, 0.35: 0.0,
+                                                                                             0.25: 0.0}
     finally:
         os.chdir(cwd)
     os.chdir("/")
