@@ -217,6 +217,11 @@ class PCLag:
     def force(self) -> None:
         self._force = True
 
+    def forget(self) -> None:
+        """The PC was reset: the next solve builds it (and counts the build) even with the
+        matrix of the last build."""
+        self._force, self._state = True, None
+
     def prepare(self) -> None:
         """Call right before the solve: decide reuse, count a build."""
         state = self.ksp.getOperators()[1].stateGet()
@@ -424,8 +429,7 @@ class LinearSystem:
         A, P = self.ksp.getOperators()
         self.ksp.getPC().reset()
         self.ksp.setOperators(A, P)
-        self.lag.force()
-        self.lag._state = None  # a build, even of the same matrix
+        self.lag.forget()
 
     def gather(self, w: fem.Function | None = None) -> None:
         """``fields`` into w (default: the work Function ``self.w``)."""
