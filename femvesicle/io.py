@@ -146,18 +146,31 @@ class Resume(NamedTuple):
 def _truncate_csv(path: Path, rows: int) -> int:
     """Keep the header and the first ``rows`` rows of a CSV written by RunWriter (atomically:
     a temporary file, then rename); returns the number of rows dropped. A missing or short
-    file is an OutputError (the rows a checkpoint counts are gone)."""
+    file is an OutputError (the rows a checkpoint counts are gone). A file from an older
+    version with fewer columns gets today's header, with NaN in the new columns."""
     if not path.is_file():
         raise OutputError(f"cannot resume: {path} is missing")
     with open(path, newline="") as fh:
-        lines = fh.read().split("\n")
+        lines = fh.read().splitlines()  # csv.DictWriter ends lines with \r\n
+    header = lines[0].split(",")
     body = [ln for ln in lines[1:] if ln.strip()]
-    complete = [ln for ln in body if ln.count(",") == len(COLUMNS) - 1]
+    complete = [ln for ln in body if ln.count(",") == len(header) - 1]
     if len(body) < rows or len(complete[:rows]) < rows or body[:rows] != complete[:rows]:
         raise OutputError(f"cannot resume: {path} has {len(body)} rows, the checkpoint counts {rows}")
+    kept = body[:rows]
+    if header != list(COLUMNS):
+        # written by an older version: its columns must all still exist; the new ones are
+        # NaN in the old rows (the rows themselves are kept as they were)
+        gone = [k for k in header if k not in COLUMNS]
+        if gone:
+            raise OutputError(f"cannot resume: {path} has columns this version does not write: {', '.join(gone)}")
+        where = {k: i for i, k in enumerate(header)}
+        kept = [",".join(v[where[k]] if k in where else "nan" for k in COLUMNS)
+                for v in (ln.split(",") for ln in kept)]
+        lines[0] = ",".join(COLUMNS)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w", newline="") as fh:
-        fh.write("\n".join([lines[0], *body[:rows]]) + "\n")
+        fh.write("\r\n".join([lines[0], *kept]) + "\r\n")
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, path)

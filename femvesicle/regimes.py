@@ -2,11 +2,12 @@
 
 ``classify(run_dir | csv path | table)`` reads the columns of ``diagnostics.csv``
 (femvesicle.analysis.read_csv) and, when the run folder has one, ``config.toml`` (shear rate
-γ, κ_B, σ_S, a_ld, dimension). It decides first the motion of the shape from θ(t), then,
-for a multicomponent vesicle, the arrangement of the l_d domains from the surface columns
-of femvesicle.surface (rings, their axis, tips), and returns a Classification with the
-rule that decided and the numbers behind it. Rules and thresholds (``Thresholds``) are
-in docs/regimes.md; in short:
+γ, κ_B, σ_S, Cn, a_ld, dimension). It decides first whether the vesicle has divided
+(fission, from ``n_membranes``), then the motion of the shape from θ(t), then, for a
+multicomponent vesicle (the domains act on the shape: κ_B ≠ 1, σ_S ≠ 1 or Cn ≥ 0.1), the
+arrangement of the l_d domains from the surface columns of femvesicle.surface (rings,
+their axis, tips), and returns a Classification with the rule that decided and the
+numbers behind it. Rules and thresholds (``Thresholds``) are in docs/regimes.md; in short:
 
 - time: rows with t < t_0 + t_skip/|γ| are an initial transient and are discarded; the
   *post-transient span* [t_s, t_end] is where rotations, oscillations and ring events are
@@ -43,7 +44,8 @@ REGIMES = {
     "Vc": "vertical ring, stable", "VI": "phase treading (l_d migrates tip to tip)",
     "VII": "swinging with cyclic ring rupture", "VIII": "tumbling with l_d anchored at the tips",
     "tank treading": "steady inclination", "swinging": "θ oscillates about a steady mean",
-    "tumbling": "the long axis turns over", "undecided": "undecided",
+    "tumbling": "the long axis turns over", "fission": "the vesicle divided into separate vesicles",
+    "undecided": "undecided",
 }
 SURFACE_NEEDED = ("n_ld_surface", "n_ld_rings", "ld_tip_fraction", "ld_axis_deg", "ld_planarity",
                   "ring_axis_vorticity_cos", "ring_axis_long_cos")
@@ -66,6 +68,8 @@ class Thresholds:
     hold_factor: float = 1.0  # ... and at least this times the longest earlier interval between ring events
     phase_turn: float = 180.0  # deg: phase treading (l_d axis relative to the long axis)
     fallback_confidence: float = 0.6  # factor when the surface columns are absent
+    line_tension: float = 0.1  # Cn (line tension / viscous stress) at which the domains act on the shape
+    fission_rows: int = 3  # rows with n_membranes ≥ 2 in a row that make a fission
 
 
 @dataclass
@@ -335,6 +339,46 @@ def _fallback(d, t, ts, tw, motion: _Motion, T: Thresholds):
 
 
 # ---------------------------------------------------------------- entry points
+def _acts_on_shape(phys: dict, comp: dict, a_ld: float, T: Thresholds) -> tuple[bool, str]:
+    """Whether the l_d domains act on the shape (multicomponent labels) or are a passive
+    marker (single-component labels), with the evidence line. They act when the membrane
+    is phase separated (0.01 < a_ld < 0.99, init ≠ uniform) and the phases differ in
+    bending (κ_B ≠ 1) or tension (σ_S ≠ 1), or their boundary carries a line tension
+    Cn ≥ ``line_tension``. Keys absent from the config take the code's defaults."""
+    from femvesicle.config import CompositionConfig, PhysicsConfig
+
+    P, C = PhysicsConfig(), CompositionConfig()
+    kB, sS, Cn = (float(phys.get(k, getattr(P, k))) for k in ("kappa_B", "sigma_S", "Cn"))
+    init = comp.get("init", C.init)
+    separated = 0.01 < a_ld < 0.99 and init != "uniform"
+    causes = [f"κ_B = {kB:g} ≠ 1"] * (kB != 1.0) + [f"σ_S = {sS:g} ≠ 1"] * (sS != 1.0) + \
+        [f"Cn = {Cn:g} ≥ {T.line_tension:g}"] * (Cn >= T.line_tension)
+    active = separated and bool(causes)
+    if active:
+        verdict = f"multicomponent ({', '.join(causes)})"
+    elif not separated:
+        verdict = "single-component (no phase-separated l_d)"
+    else:
+        verdict = (f"single-component: l_d is a passive marker (κ_B = σ_S = 1, line tension Cn = {Cn:g} "
+                   f"< {T.line_tension:g})")
+    return active, f"config: κ_B = {kB:g}, σ_S = {sS:g}, Cn = {Cn:g}, a_ld = {a_ld:g}, init {init} → {verdict}"
+
+
+def _fission(d, t, T: Thresholds) -> str | None:
+    """The evidence line when the run ends divided: ``n_membranes`` ≥ 2 in the last
+    ``fission_rows`` rows and more (None without the column or without a fission)."""
+    if "n_membranes" not in d:
+        return None
+    n = np.asarray(d["n_membranes"], dtype=float)
+    split = np.nan_to_num(n) >= 2
+    if split.size < T.fission_rows or not split[-T.fission_rows:].all():
+        return None
+    i = len(split) - int(np.argmin(split[::-1])) if not split.all() else 0  # start of the final run
+    first = np.flatnonzero(split)[0]
+    return (f"{int(n[-1])} separate membranes at t = {t[-1]:g}; divided since t = {t[i]:g} "
+            f"({len(split) - i} rows; first row with ≥ 2 membranes at t = {t[first]:g})")
+
+
 def classify(source, *, multicomponent: bool | None = None, dim: int | None = None, gamma: float | None = None,
              thresholds: Thresholds = Thresholds()) -> Classification:
     """Regime of a run: ``source`` is a run folder (diagnostics.csv and config.toml), a
@@ -354,10 +398,8 @@ def classify(source, *, multicomponent: bool | None = None, dim: int | None = No
     if multicomponent is None:
         a_ld = float(comp.get("a_ld", _median(d.get("a_ld", [math.nan]))))
         if cfg:
-            passive = phys.get("kappa_B", 1.0) == 1.0 and phys.get("sigma_S", 1.0) == 1.0
-            multicomponent = (not passive) and 0.01 < a_ld < 0.99 and comp.get("init", "caps") != "uniform"
-            ev.append(f"config: κ_B = {phys.get('kappa_B', 1.0):g}, σ_S = {phys.get('sigma_S', 1.0):g}, "
-                      f"a_ld = {a_ld:g} → {'multicomponent' if multicomponent else 'single-component (l_d passive)'}")
+            multicomponent, why = _acts_on_shape(phys, comp, a_ld, T)
+            ev.append(why)
         else:
             multicomponent = 0.01 < a_ld < 0.99
             ev.append(f"no config: a_ld = {a_ld:.3g} → assumed {'multi' if multicomponent else 'single'}-component")
@@ -373,6 +415,14 @@ def classify(source, *, multicomponent: bool | None = None, dim: int | None = No
         return undecided("the table has no t / theta_deg rows")
     t = np.asarray(d["t"], dtype=float)
     th = np.asarray(d["theta_deg"], dtype=float)
+    split = _fission(d, t, T)
+    if split is not None:  # θ of two vesicles is no shape's inclination: decided before the motion
+        ev.append(split)
+        out.regime, out.confidence = "fission", 1.0
+        out.rule = (f"fission: ≥ 2 separate membranes (n_membranes) in ≥ {T.fission_rows} rows in a row, "
+                    f"to the end of the run")
+        out.window = (float(t[0]), float(t[-1]))
+        return out
     ts = t[0] + T.t_skip / abs(gamma)
     tw = max(ts, 0.5 * (ts + t[-1]))
     out.window = (tw, float(t[-1]))

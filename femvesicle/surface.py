@@ -26,6 +26,9 @@ connected components of {c_h > 0} (l_d) and {c_h ≤ 0} (l_o) on Γ_h:
    of Γ_h \\ D, from the adjacency graph of all l_d and l_o components with D removed,
    counting only pieces of area ≥ ``min_fraction`` |Γ_h|.
 
+Separate membranes (``n_membranes``, a fission): the components of Γ_h itself, before
+the cut at c = 0, of area ≥ ``min_fraction`` |Γ_h|.
+
 A **ring** (3D) is an l_d domain whose complement has exactly two such pieces (an
 annulus on the sphere-like membrane: χ = 0, two loops; small l_o islands inside the band
 do not spoil it). Its **axis** a is the normal of its best-fit plane: the eigenvector of
@@ -67,7 +70,7 @@ from femvesicle.analysis import RING_ORIENTATION  # which body-frame axis a ring
 #: Fixed CSV columns (docs/regimes.md gives their definitions).
 SURFACE_COLUMNS = ("n_ld_surface", "n_lo_surface", "n_ld_rings", "ld_largest_fraction",
                    "ld_tip_fraction", "ld_axis_deg", "ld_planarity", "ring_axis_vorticity_cos",
-                   "ring_axis_long_cos", "shape_prolateness")
+                   "ring_axis_long_cos", "shape_prolateness", "n_membranes")
 #: Domains (and complement pieces) below this fraction of the membrane area are not counted.
 MIN_FRACTION = 1e-3
 
@@ -299,6 +302,7 @@ class SurfaceDomains:
     ld: list[Domain] = field(default_factory=list)
     lo: list[Domain] = field(default_factory=list)
     n_small: int = 0  # components below min_fraction (not in ld / lo)
+    n_membranes: int = 0  # connected components of Γ_h of area ≥ min_fraction |Γ_h| (2: a fission)
     summary: dict = field(default_factory=dict)
 
     @property
@@ -399,6 +403,10 @@ def _analyse(mem: Membrane, m, G, min_fraction) -> SurfaceDomains:
     if len(mem.cells) == 0:  # no membrane in the mesh
         res.summary = {k: 0 if k.startswith("n_") else math.nan for k in SURFACE_COLUMNS}
         return res
+    # separate membranes (a fission): components of Γ_h itself, before the cut at c = 0
+    mlab, nm = _labels(mem.cells, len(mem.points))
+    marea = np.bincount(mlab, weights=_measures(mem.points, mem.cells), minlength=nm)
+    res.n_membranes = int((marea >= min_fraction * marea.sum()).sum())
     P, cells, phase = _split_at_zero(mem)
     w = _measures(P, cells)
     S = res.area = float(w.sum())
@@ -468,6 +476,7 @@ def _summary(res, P, cells, phase, w, m3, R, G) -> dict[str, float]:
     ld = phase == 1
     A_ld = float(w[ld].sum())
     out = {"n_ld_surface": res.n_ld, "n_lo_surface": res.n_lo, "n_ld_rings": len(res.rings),
+           "n_membranes": res.n_membranes,
            "ld_largest_fraction": res.ld[0].area_fraction if res.ld else 0.0,
            "ld_tip_fraction": nan, "ld_axis_deg": nan, "ld_planarity": nan,
            "ring_axis_vorticity_cos": nan, "ring_axis_long_cos": nan, "shape_prolateness": nan}

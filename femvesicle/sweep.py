@@ -675,6 +675,7 @@ REGIME_STYLE = {
     "Va": ("#9467bd", "D"), "Vb": ("#8c564b", "P"), "Vc": ("#e377c2", "X"), "VI": ("#17becf", "*"),
     "VII": ("#bcbd22", "h"), "VIII": ("#393b79", "p"),
     "tank treading": ("#2ca02c", "o"), "swinging": ("#ff7f0e", "d"), "tumbling": ("#393b79", "<"),
+    "fission": ("#e6550d", "8"),
     "undecided": ("#9e9e9e", "o"), "failed": ("#000000", "x"), "not finished": ("#bdbdbd", "o"),
 }
 LOG_KEYS = {"Ca", "Re", "Pe", "Pe_Gamma", "M_s", "xi", "dt", "dt_min", "dt_max", "tol", "mu_ratio"}

@@ -1,10 +1,8 @@
 """Run folder, CLI and ParaView: what a user gets from `femvesicle run`."""
 import json
-import math
 import os
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -195,9 +193,29 @@ def test_adaptive_run_conserves_across_remesh(shared_tmp):
 def test_diagnostics_independent_of_rank_count(shared_tmp):
     """The same fixed-mesh no-flow run on all ranks and on one rank alone gives the same
     diagnostics CSV to 1e-8 relative (only solver round-off differs)."""
-    comm = MPI.COMM_WORLD
     over = FAST + ["time.t_end=0.04", "time.dt=0.01", "output.every=2", "composition.a_ld=0.6",
                    "physics.kappa_B=0.5", "vesicle.angle_deg=20"]
     cfg = config.load(overrides=over)
     a, b = run_on_all_ranks_and_one(cfg, shared_tmp)
     assert_same_columns(a, b, 1e-8, COLUMNS)
+
+
+@pytest.mark.skipif(MPI.COMM_WORLD.rank != 0, reason="file-level check on one rank")
+def test_resume_keeps_the_rows_of_an_older_csv_layout(tmp_path):
+    """A run written before a column was added (n_membranes, 2026-12-22) resumes: its rows
+    are kept, the new column is NaN in them; a column that no longer exists is refused."""
+    from femvesicle.io import _truncate_csv
+
+    old = [k for k in COLUMNS if k != "n_membranes"]
+    p = tmp_path / "diagnostics.csv"
+    rows = [[str(i + 0.5 * j) for j in range(len(old))] for i in range(4)]
+    p.write_text("\n".join([",".join(old)] + [",".join(r) for r in rows]) + "\n")
+    assert _truncate_csv(p, 3) == 1
+    d = read_csv(p)
+    assert list(d) == list(COLUMNS) and d["t"].size == 3
+    assert np.isnan(d["n_membranes"]).all()
+    for j, k in enumerate(old):
+        assert np.array_equal(d[k], [i + 0.5 * j for i in range(3)]), k
+    p.write_text(",".join(old + ["gone"]) + "\n" + ",".join("1" * (len(old) + 1)) + "\n")
+    with pytest.raises(OutputError, match="gone"):
+        _truncate_csv(p, 1)

@@ -26,7 +26,7 @@ def series(theta, t=T, **cols):
          "ld_largest_fraction": np.full(n, 0.2), "ld_tip_fraction": np.full(n, 0.9),
          "ld_axis_deg": wrap180(theta), "ld_planarity": np.full(n, 0.1),
          "ring_axis_vorticity_cos": np.full(n, np.nan), "ring_axis_long_cos": np.full(n, np.nan),
-         "shape_prolateness": np.full(n, 0.9)}
+         "shape_prolateness": np.full(n, 0.9), "n_membranes": np.ones(n)}
     d.update({k: np.broadcast_to(np.asarray(v, dtype=float), (n,)).copy() for k, v in cols.items()})
     return d
 
@@ -204,7 +204,8 @@ def test_2d_has_no_ring_regimes():
 
 def test_run_folder_with_config(tmp_path):
     """A run folder: diagnostics.csv (read with femvesicle.io.read_csv) and config.toml
-    (κ_B = σ_S = 1: the l_d patch is a passive marker, so single-component labels)."""
+    (κ_B = σ_S = 1 and a weak line tension: the l_d patch is a passive marker, so
+    single-component labels)."""
     d = series(45 - 20 * T)
     cols = list(d)
     with open(tmp_path / "diagnostics.csv", "w") as f:
@@ -212,7 +213,7 @@ def test_run_folder_with_config(tmp_path):
         for i in range(T.size):
             f.write(",".join(repr(float(d[k][i])) for k in cols) + "\n")
     (tmp_path / "config.toml").write_text("[mesh]\ndim = 3\n[physics]\nkappa_B = 1.0\nsigma_S = 1.0\n"
-                                          "gamma = 1.0\n[composition]\na_ld = 0.4\n")
+                                          "Cn = 0.01\ngamma = 1.0\n[composition]\na_ld = 0.4\n")
     assert read_csv(tmp_path / "diagnostics.csv")["t"].size == T.size
     c = check(tmp_path, "tumbling")
     assert not c.multicomponent and c.dim == 3
@@ -220,3 +221,47 @@ def test_run_folder_with_config(tmp_path):
     check(tmp_path, "VIII")
     text = regimes.format_classification(regimes.classify(tmp_path))
     assert text.startswith("regime: VIII (tumbling with l_d anchored at the tips), confidence")
+
+
+def _folder(tmp_path, d, config):
+    cols = list(d)
+    with open(tmp_path / "diagnostics.csv", "w") as f:
+        f.write(",".join(cols) + "\n")
+        for i in range(len(d["t"])):
+            f.write(",".join(repr(float(d[k][i])) for k in cols) + "\n")
+    (tmp_path / "config.toml").write_text(config)
+    return tmp_path
+
+
+def test_line_tension_makes_the_domains_active(tmp_path):
+    """κ_B = σ_S = 1 but Cn = 2 (V2, d₂ = 0.35): the domains shape the vesicle, so the
+    multicomponent rules apply (tumbling with caps at the tips: VIII). Cn = 0.01 (the
+    tank-treading marker) and a config without Cn (the default 0.2) decide as the rule says."""
+    d = series(45 - 20 * T)
+    base = "[mesh]\ndim = 3\n[physics]\nkappa_B = 1.0\nsigma_S = 1.0\n{}[composition]\na_ld = 0.6\n"
+    c = check(_folder(tmp_path, d, base.format("Cn = 2.0\n")), "VIII")
+    assert c.multicomponent and any("Cn = 2 ≥ 0.1" in e for e in c.evidence)
+    c = check(_folder(tmp_path, d, base.format("Cn = 0.01\n")), "tumbling")
+    assert any("passive marker" in e for e in c.evidence)
+    assert check(_folder(tmp_path, d, base.format("")), "VIII").multicomponent  # default Cn 0.2
+    # uniform composition: no domains whatever the parameters
+    c = check(_folder(tmp_path, d, base.format("Cn = 2.0\n").replace("a_ld = 0.6", "a_ld = 0.6\ninit = 'uniform'")),
+              "tumbling")
+    assert not c.multicomponent
+
+
+def test_fission():
+    """The vesicle divides at t = 1.8 and stays divided: fission, whatever θ does after."""
+    t = np.round(np.arange(0, 3.30001, 0.1), 10)
+    n = np.where(t >= 1.8, 2.0, 1.0)
+    c = check(series(25 + 30 * np.sin(t), t, n_membranes=n), "fission")
+    assert any("divided since t = 1.8" in e for e in c.evidence)
+
+
+def test_a_membrane_split_that_heals_or_flickers_is_not_fission():
+    # divided for two rows at the end (fewer than fission_rows = 3): not yet a fission
+    n = np.where(T >= 39.85, 2.0, 1.0)
+    assert regimes.classify(series(steady(), n_membranes=n), multicomponent=False).regime == "tank treading"
+    # divided in the middle and joined again: the motion decides
+    n = np.where((T > 10) & (T < 12), 2.0, 1.0)
+    check(series(steady(), n_membranes=n), "tank treading", multicomponent=False)

@@ -228,3 +228,38 @@ def test_all_ranks_agree_with_one_rank():
     ca, cb = a.columns(), b.columns()
     for k in surface.SURFACE_COLUMNS:
         assert ca[k] == pytest.approx(cb[k], rel=1e-9, abs=1e-12, nan_ok=True), k
+
+
+def _two_disks(gap, r=0.6):
+    """φ > 0 inside either of two disks of radius r centred on the x axis with ``gap``
+    between them (gap < 0: they overlap into one dumbbell-like region)."""
+    xc = r + gap / 2
+
+    def phi(x):
+        d = np.minimum(np.hypot(x[0] - xc, x[1]), np.hypot(x[0] + xc, x[1])) - r
+        return np.tanh(-d / W)
+    return phi
+
+
+@pytest.mark.parametrize("gap, n", [(0.3, 2), (0.05, 2), (-0.2, 1)])
+def test_separate_membranes_are_counted(gap, n):
+    """A fission: two vesicles 0.3 and 0.05 apart (the second a quarter of ε, half a cell)
+    have two membranes; overlapping disks (a neck) have one. c: l_d on the right vesicle,
+    l_o on the left, so the domain count does not tell them apart."""
+    msh = dmesh.create_rectangle(MPI.COMM_WORLD, [np.array([-2.0, -1.5]), np.array([2.0, 1.5])], [80, 60])
+    st = _fields(msh, _two_disks(gap), lambda x: np.tanh(x[0] / W))
+    r = surface.surface_domains(st)
+    assert r.n_membranes == n
+    assert r.columns()["n_membranes"] == n
+    assert (r.n_ld, r.n_lo) == (1, 1) if n == 2 else True
+
+
+def test_a_droplet_below_the_area_floor_is_not_a_membrane(box):
+    """One sphere plus a speck of φ > 0 whose surface is under MIN_FRACTION of the total:
+    one membrane (a stray cut cell is not a fission)."""
+    def phi(x):  # a speck of radius 0.01 about the mesh vertex (1.35, 1.35, 1.35)
+        speck = np.linalg.norm(x - np.array([[1.35], [1.35], [1.35]]), axis=0) - 0.01
+        return np.maximum(sphere_phi(x), np.tanh(-speck / W))
+    st = _fields(box, phi, lambda x: np.ones(x.shape[1]))
+    assert surface.surface_domains(st).n_membranes == 1
+    assert surface.surface_domains(st, min_fraction=0.0).n_membranes == 2  # the speck is there
