@@ -375,7 +375,10 @@ def _fission(d, t, T: Thresholds) -> str | None:
         return None
     i = len(split) - int(np.argmin(split[::-1])) if not split.all() else 0  # start of the final run
     first = np.flatnonzero(split)[0]
-    return (f"{int(n[-1])} separate membranes at t = {t[-1]:g}; divided since t = {t[i]:g} "
+    since = f"since t = {t[i]:g}"
+    if i > 0 and not np.isfinite(n[i - 1]):  # rows before it lack the column (an older version)
+        since = f"since t = {t[i]:g} at the latest (the rows before have no n_membranes)"
+    return (f"{int(n[-1])} separate membranes at t = {t[-1]:g}; divided {since} "
             f"({len(split) - i} rows; first row with ≥ 2 membranes at t = {t[first]:g})")
 
 
