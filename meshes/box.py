@@ -34,6 +34,8 @@ from __future__ import annotations
 import importlib
 import logging
 import math
+import signal
+import threading
 import time
 
 import numpy as np
@@ -42,16 +44,44 @@ from mpi4py import MPI
 from femvesicle import geometry
 
 
+def _main_thread_sigint():
+    """The Python SIGINT handler (None outside the main thread, where it cannot be set)."""
+    return signal.getsignal(signal.SIGINT) if threading.current_thread() is threading.main_thread() else None
+
+
+def _restore_sigint(handler) -> None:
+    if handler is not None and signal.getsignal(signal.SIGINT) is not handler:
+        signal.signal(signal.SIGINT, handler)
+
+
+def _import_keeping_sigint(name: str):
+    """``importlib.import_module(name)``, where the import may not change the SIGINT handler:
+    gmsh's Python module sets it to SIG_DFL when imported, and a Ctrl-C (delivered to any
+    thread) would then kill a run without its checkpoint."""
+    if threading.current_thread() is not threading.main_thread():
+        return importlib.import_module(name)
+    real = signal.signal
+
+    def keep_sigint(sig, handler):
+        return signal.getsignal(sig) if sig == signal.SIGINT else real(sig, handler)
+
+    signal.signal = keep_sigint
+    try:
+        return importlib.import_module(name)
+    finally:
+        signal.signal = real
+
+
 class _Lazy:
     """A module imported at its first use: ``estimate_size`` and ``size_guard`` run without gmsh
-    (0.4 s to import; and importing it sets SIGINT to SIG_DFL), so a refused run stops fast."""
+    (0.4 s to import), so a refused run stops fast; the import keeps the SIGINT handler."""
 
     def __init__(self, name: str):
         self._name, self._module = name, None
 
     def __getattr__(self, attr):
         if self._module is None:
-            self._module = importlib.import_module(self._name)
+            self._module = _import_keeping_sigint(self._name)
         return getattr(self._module, attr)
 
 
@@ -160,6 +190,9 @@ class _GmshSession:
         self.owner = self.started = False
 
     def start(self):
+        # gmsh.finalize() puts back the SIGINT handler of the time gmsh was imported: keep the
+        # caller's (a Ctrl-C during a mesh build then reaches the run's handler: exit 4)
+        self.sigint = _main_thread_sigint()
         self.owner = not _gmsh_running()
         if self.owner:
             gmsh.initialize(readConfigFiles=False)  # no user gmshrc: reproducible meshes
@@ -182,6 +215,7 @@ class _GmshSession:
         self.started = False
         if self.owner:
             gmsh.finalize()
+            _restore_sigint(self.sigint)
             return
         gmsh.model.remove()
         if self.prev_model is not None:

@@ -309,6 +309,32 @@ def test_signal_writes_checkpoint_and_exits_4(tmp_path, unbroken, sig):
 
 
 @needs_exe
+def test_sigint_during_mesh_build_exits_4(tmp_path):
+    """A Ctrl-C while gmsh is imported or meshing (importing gmsh sets SIGINT to SIG_DFL, which
+    killed the run with -2 and no checkpoint) stops the run after step 0 with a checkpoint and
+    exit 4, at any moment after the handler is installed."""
+    rng = random.Random(4100)
+    tested = 0
+    for i in range(3):
+        out = tmp_path / f"run{i}"
+        p = subprocess.Popen(cmd(["run", *sets(NOCK), "--out", str(out), "--quiet"]), env=env(), cwd=ROOT,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        log = out / "run.log"
+        while p.poll() is None and not (log.exists() and "size estimate" in log.read_text()):
+            time.sleep(0.005)
+        time.sleep(rng.uniform(0.02, 0.4))  # gmsh's import and the build take ~0.5 s here
+        if csv_rows(out / "diagnostics.csv") > 0:
+            continue  # the build was over: not the case under test
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=120)
+        assert p.returncode == 4, f"rc {p.returncode}: {err}"
+        assert "interrupted by SIGINT after step 0" in err, err
+        assert len(ck.list_checkpoints(out / "checkpoints")) == 1
+        tested += 1
+    assert tested, "every build was over before the signal: nothing tested"
+
+
+@needs_exe
 def test_sigterm_to_one_rank_stops_all(tmp_path, unbroken):
     """On two ranks a SIGTERM that reaches one rank only is agreed by all (allreduce after each
     step): one checkpoint, exit 4 through mpirun; resumed on two ranks it agrees with the
