@@ -42,12 +42,14 @@ from femvesicle.solvers import field_index_sets
 def schur_terms(W, phi, phys, eps):
     """The (p̂, λ̂) forms the candidates are built from, on the trial/test functions of W:
     M_p/μ, M_{ζ²}/μ, M_ζ-cross/μ, C = ξε²∫φ²∇λ̂·∇w and K_Γ = ε²∫ζ²P∇λ̂·∇w/μ."""
-    _, p, _, _, _, lam = ufl.TrialFunctions(W)
-    _, q, _, _, _, w = ufl.TestFunctions(W)
+    trial, test = ufl.TrialFunctions(W), ufl.TestFunctions(W)
+    p, lam = trial[FIELDS.index("p")], trial[FIELDS.index("lam")]
+    q, w = test[FIELDS.index("p")], test[FIELDS.index("lam")]
     mu, z = E.mu(phi, phys.mu_ratio), E.zeta(phi, eps)
     return {"Mp": p * q / mu, "Ml": z**2 * lam * w / mu, "X": z * (p * w + lam * q) / mu,
             "C": phys.xi * eps**2 * phi**2 * ufl.inner(ufl.grad(lam), ufl.grad(w)),
-            "K": eps**2 * z**2 * ufl.inner(P(phi) * ufl.grad(lam), ufl.grad(w)) / mu}
+            "K": eps**2 * z**2 * ufl.inner(P(phi) * ufl.grad(lam), ufl.grad(w)) / mu,
+            "L": eps**2 * phi**2 * ufl.inner(ufl.grad(lam), ufl.grad(w)) / mu}
 
 
 def candidate(name, terms, dim):
@@ -58,6 +60,8 @@ def candidate(name, terms, dim):
     if name == "coupled":
         a = (dim - 1) / dim
         return Mp + a * Ml + a * terms["X"] + C
+    if name.startswith("lap"):  # a bulk Laplacian off the membrane: its Dirichlet-to-Neumann map is ~ε|k|
+        return Mp + Ml + C + float(name[3:]) * terms["L"]
     if name.startswith("sc"):
         return Mp + float(name[2:]) * Ml + C
     raise SystemExit(f"unknown candidate {name!r}")
@@ -168,6 +172,13 @@ def spectrum(Jf, iu, ipl, Shat, idx, step, fl, terms) -> None:
             H[i, :], H[:, i], H[i, i] = 0.0, 0.0, Shl[i, i]
         show(f"lam after p, half-order candidate (c = {c:g}, theta = {theta:g})", sla.eigvals(Sl, H))
 
+    # the same operator through its inverse: (θG)⁻¹ = θ⁻¹[M⁻¹ + c^{-1/2} K^{-1/2}] on the band
+    # (1/f(x) = 1 + (cx)^{-1/2}), a sum that sparse solves can apply; C⁻¹-like off it
+    for c, theta, shift in INVERSE_FORMS:
+        Pinv = -inverse_half_order(M, K, C, c, theta, shift, pinned)
+        show(f"lam after p, inverse form (c = {c:g}, theta = {theta:g}, C in the band solve x {shift:g})",
+             np.linalg.eigvals(Pinv @ Sl))
+
     W = step.W
     V5, m5 = W.sub(FIELDS.index("lam")).collapse()
     f5 = fem.Function(V5)
@@ -194,6 +205,36 @@ def half_order(M, K, c):
     G = np.zeros_like(M)
     G[np.ix_(band, band)] = MV @ np.diag(r / (1 + r)) @ MV.T
     return G
+
+
+#: (c, θ, shift) of the inverse-form candidates printed by --eig (c = inf: (θM + C)⁻¹ alone)
+INVERSE_FORMS = ((4.0, 0.3, 0.0), (4.0, 0.3, 1.0), (16.0, 0.3, 1.0), (64.0, 0.3, 1.0), (256.0, 0.3, 1.0),
+                 (np.inf, 0.3, 1.0), (np.inf, 1.0, 1.0), (64.0, 1.0, 1.0))
+
+
+def inverse_half_order(M, K, C, c, theta, shift, pinned):
+    """P⁻¹ = (θM + C)⁻¹ + (c^{-1/2}/θ) F, F = V x^{-1/2} Vᵀ on the band dofs from
+    (K + shift·C/θ) v = x M v (Vᵀ M V = I): on band modes with C ≪ θM this is (θ M f(M⁻¹K))⁻¹
+    with f(x) = √(cx)/(1 + √(cx)), since 1/f = 1 + (cx)^{-1/2}. Dense, the exact x^{-1/2}:
+    a rational approximation replaces it by Σ_j w_j (K + shift·C/θ + t_j M)⁻¹ (sparse solves).
+    Pinned dofs: identity."""
+    import scipy.linalg as sla
+    n = M.shape[0]
+    free = np.setdiff1d(np.arange(n), pinned)
+    Pinv = np.zeros_like(M)
+    A0 = theta * M + C
+    Pinv[np.ix_(free, free)] = np.linalg.inv(A0[np.ix_(free, free)])
+    band = np.nonzero(np.diag(M) > 1e-6 * np.diag(M).max())[0]
+    band = np.setdiff1d(band, pinned)
+    Mb = M[np.ix_(band, band)]
+    Kb = (K + shift * C / theta)[np.ix_(band, band)]
+    x, V = sla.eigh(Kb, Mb)
+    x = np.maximum(x, 1e-12 * x.max())
+    if np.isfinite(c):
+        Pinv[np.ix_(band, band)] += (c ** -0.5 / theta) * (V @ np.diag(x ** -0.5) @ V.T)
+    for i in pinned:
+        Pinv[i, i] = 1.0
+    return Pinv
 
 
 if __name__ == "__main__":
