@@ -87,6 +87,9 @@ def main() -> None:
     ap.add_argument("--cand", default="diag")
     ap.add_argument("--u-amg", action="store_true")
     ap.add_argument("--eig", action="store_true")
+    ap.add_argument("--amg-opts", default="", metavar="'k=v ...'",
+                    help="--u-amg: PETSc options for the A V-cycles (prefix amg_u_, no leading -), e.g. "
+                    "'pc_hypre_boomeramg_nodal_coarsen=6 pc_hypre_boomeramg_vec_interp_variant=2'")
     ap.add_argument("--pencil", default=None, metavar="C,THETA,ALPHA",
                     help="the λ̂ block by the one-pencil half-order inverse (sparse solves; see PencilSchur)")
     ap.add_argument("--poles", type=float, default=1.0, metavar="K",
@@ -98,6 +101,10 @@ def main() -> None:
     comm = MPI.COMM_WORLD
     if comm.size > 1:
         sys.exit("serial only")
+    opts = PETSc.Options()
+    for kv in a.amg_opts.split():
+        k, _, v = kv.partition("=")
+        opts["amg_u_" + k] = v
     cfg, step = first_jacobian(comm, a.dim, a.h, a.eps, a.dt)
     s, st = step.system, step.state
     iss = field_index_sets(step.W)
@@ -136,6 +143,8 @@ def main() -> None:
         sub.setType("preonly")
         if amg:
             sub.getPC().setType("hypre")
+            sub.setOptionsPrefix("amg_u_")
+            sub.setFromOptions()
         else:
             sub.getPC().setType("lu")
             sub.getPC().setFactorSolverType("mumps")
@@ -312,17 +321,20 @@ class PencilSchur:
         coupling S_λp = J_λp − J_λu A⁻¹ J_up (one A solve per application)."""
         self.J_lp, self.J_lu = Jf.createSubMatrix(il_f, ip_f), Jf.createSubMatrix(il_f, iu)
         self.J_up = Jf.createSubMatrix(iu, ip_f)
-        self.ka = self._ksp(Jf.createSubMatrix(iu, iu), "amg" if amg else "lu", Jf.getComm())
+        self.ka = self._ksp(Jf.createSubMatrix(iu, iu), "amg" if amg else "lu", Jf.getComm(), prefix="amg_u_")
         self.vu, self.wu = self.J_up.createVecLeft(), self.J_up.createVecLeft()
 
     @staticmethod
-    def _ksp(A, sub, comm):
+    def _ksp(A, sub, comm, prefix=None):
         ksp = PETSc.KSP().create(comm)
         ksp.setOperators(A)
         ksp.setType("preonly")
         pc = ksp.getPC()
         if sub == "amg":
             pc.setType("hypre")
+            if prefix:
+                ksp.setOptionsPrefix(prefix)
+                ksp.setFromOptions()
         else:
             pc.setType("lu")
             pc.setFactorSolverType("mumps")
