@@ -127,9 +127,10 @@ class _Signals:
         return self
 
     def rearm(self) -> None:
-        """Install the handlers again where something replaced them: gmsh's Python module sets
-        SIGINT to SIG_DFL when imported and puts its import-time handler back at every
-        ``gmsh.finalize()`` (each mesh build and re-mesh)."""
+        """Install the handlers again where something replaced them. meshes.box keeps SIGINT
+        across its gmsh import and ``gmsh.finalize()``; this also covers a gmsh imported
+        elsewhere (gmsh sets SIGINT to SIG_DFL when imported, and puts its import-time handler
+        back at every ``gmsh.finalize()``)."""
         for sig in self._old:
             if signal.getsignal(sig) is not self._handler:
                 signal.signal(sig, self._handler)
@@ -174,7 +175,7 @@ def run(cfg=None, out: str | Path | None = None, quiet: bool = False, overwrite:
 
     with _Signals() as signals:
         mesh, _, facet_tags = mesh_from_config(comm, cfg)
-        signals.rearm()  # gmsh.finalize() put back its own SIGINT handler
+        signals.rearm()  # in case a gmsh imported elsewhere changed SIGINT
         run = _Run(initial_state(mesh, facet_tags, cfg), cfg, out)
         run.signals = signals
         with RunWriter(comm, out, cfg, mesh, overwrite=overwrite, xdmf=cfg.output.xdmf) as writer:
