@@ -1,7 +1,7 @@
 """Block preconditioners for the implicit coupled system (docs/implicit.md, issue 12).
 
     .venv/bin/python benchmarks/coupled_blocks.py [--dim 2|3] [--h H] [--eps EPS] [--dt DT]
-        [--Ca CA] [--order membrane|flow] [--flow lu|schur-amg] [--direct] [--opts "k=v ..."]
+        [--Ca CA] [--order membrane|flow] [--flow lu|schur-amg|pencil [--u-amg]] [--direct] [--opts "k=v ..."]
 
 Assembles the Jacobian of the first Newton iteration (from the initial state) on
 a shear box (walls_periodic; 3D: the small box of tests/test_coupled.py) and
@@ -10,7 +10,9 @@ fieldsplit over two groups of forms.coupled.FIELDS: membrane (φ, ω, g, c, ω_c
 (u, p̂, λ̂), ``--order`` first. Each group: MUMPS LU; ``--flow schur-amg`` makes
 the flow group one application of a Schur fieldsplit (u | p̂, λ̂) with
 BoomerAMG on u and ``selfp`` + Jacobi on the Schur complement (options of the
-flow group under the prefix ``fieldsplit_flow_``, settable with ``--opts``).
+flow group under the prefix ``fieldsplit_flow_``, settable with ``--opts``); ``--flow pencil``
+makes it one application of the lower Schur factorization of benchmarks/flow_schur.py with
+the one-pencil (p̂, λ̂) block (``--u-amg``: A by one BoomerAMG V-cycle).
 ``--direct``: a MUMPS LU of the whole system instead. Prints the outer
 iterations, seconds and the true relative residual. Serial.
 """
@@ -70,7 +72,11 @@ def main() -> None:
     ap.add_argument("--dt", type=float, default=0.02)
     ap.add_argument("--Ca", type=float, default=None)
     ap.add_argument("--order", choices=("membrane", "flow"), default="membrane")
-    ap.add_argument("--flow", choices=("lu", "schur-amg"), default="lu")
+    ap.add_argument("--flow", choices=("lu", "schur-amg", "pencil"), default="lu")
+    ap.add_argument("--inner-rtol", type=float, default=None, help="--flow pencil: an inner FGMRES on "
+                    "the flow group to this tolerance (default: one application)")
+    ap.add_argument("--u-amg", action="store_true", help="--flow pencil: A by one BoomerAMG V-cycle "
+                    "(strong threshold 0.5) instead of LU")
     ap.add_argument("--direct", action="store_true")
     ap.add_argument("--opts", default="", help="extra PETSc options, 'key=value ...' (no leading -)")
     a = ap.parse_args()
@@ -120,6 +126,9 @@ def main() -> None:
         pc.setUp()
         for g, sub in zip(order, pc.getFieldSplitSubKSP()):
             sub.setOptionsPrefix(f"fieldsplit_{g}_")
+            if g == "flow" and a.flow == "pencil":
+                pencil_flow(sub, A, step, cfg, indices, IS, a.u_amg, comm, a.inner_rtol)
+                continue
             if g == "flow" and a.flow == "schur-amg":
                 gf = indices(FLOW)
                 u = np.searchsorted(gf, indices(("u",)))
@@ -141,6 +150,59 @@ def main() -> None:
     label = "direct (MUMPS)" if a.direct else f"{a.order} first, flow {a.flow}"
     print(f"{label}: reason {ksp.getConvergedReason()}, {ksp.getIterationNumber()} iterations, "
           f"{time.perf_counter() - t0:.1f} s, relative residual {r.norm() / b.norm():.2e}")
+
+
+def pencil_flow(sub, A, step, cfg, indices, IS, u_amg, comm, inner_rtol=None) -> None:
+    """The flow group as one application of a lower Schur factorization (u | p̂, λ̂): A by LU (or
+    one BoomerAMG V-cycle, strong threshold 0.5), the (p̂, λ̂) block by flow_schur.PencilSchur
+    (c = 4, θ = 0.3, α = 1, block lower triangular with the exact S_λp; docs/implicit.md)."""
+    import ufl
+    from dolfinx import fem
+
+    from flow_schur import PencilSchur, candidate, schur_terms
+
+    gf = indices(FLOW)
+    fl = IS(gf)
+    iu, ipl = IS(np.searchsorted(gf, indices(("u",)))), IS(np.searchsorted(gf, indices(("p", "lam"))))
+    terms = schur_terms(step.W, step.state.phi, cfg.physics, cfg.interface.eps_phi)
+
+    def on_pl(form):
+        M = step.space.matrix(fem.form(form * ufl.dx), step.system.bcs).createSubMatrix(fl, fl)
+        return M.createSubMatrix(ipl, ipl)
+
+    Jf = A.createSubMatrix(fl, fl)
+    if inner_rtol is None:
+        sub.setType("preonly")
+    else:  # an inner FGMRES on the flow group to that relative tolerance
+        sub.setType("fgmres")
+        sub.setTolerances(rtol=inner_rtol, max_it=400)
+        sub.setGMRESRestart(400)
+    spc = sub.getPC()
+    spc.setType("fieldsplit")
+    spc.setFieldSplitIS(("u", iu), ("plam", ipl))
+    spc.setFieldSplitType(PETSc.PC.CompositeType.SCHUR)
+    spc.setFieldSplitSchurFactType(PETSc.PC.SchurFactType.LOWER)
+    spc.setFieldSplitSchurPreType(PETSc.PC.SchurPreType.USER, on_pl(-candidate("diag", terms, step.W.mesh.topology.dim)))
+    spc.setUp()
+    ku, ks = spc.getFieldSplitSubKSP()
+    ku.setType("preonly")
+    opts = PETSc.Options()
+    if u_amg:
+        opts["amg_u_pc_hypre_boomeramg_strong_threshold"] = 0.5
+        ku.getPC().setType("hypre")
+        ku.setOptionsPrefix("amg_u_")
+        ku.setFromOptions()
+    else:
+        ku.getPC().setType("lu")
+        ku.getPC().setFactorSolverType("mumps")
+    pl = indices(("p", "lam"))
+    shell = PencilSchur(on_pl, terms, (IS(np.searchsorted(pl, indices(("p",)))),
+                                       IS(np.searchsorted(pl, indices(("lam",))))), 4.0, 0.3, 1.0, 1.0, "lu", comm)
+    shell.couple(Jf, iu, IS(np.searchsorted(gf, indices(("p",)))), IS(np.searchsorted(gf, indices(("lam",)))),
+                 u_amg)
+    ks.setType("preonly")
+    ks.getPC().setType("python")
+    ks.getPC().setPythonContext(shell)
 
 
 if __name__ == "__main__":
