@@ -16,7 +16,6 @@ constraint and pins):
 - ``coupled``: −[(1/μ)[[M_p, a M_ζ], [a M_ζ, a M_{ζ²}]] + C̃], a = (d − 1)/d (the isotropic
   average of |P k|²/|k|², the constant-coefficient symbol of the p̂–λ̂ cross term)
 - ``scALPHA``: ``diag`` with M_{ζ²} scaled by ALPHA.
-
 - ``lapB``:     ``diag`` plus B ε²∫φ²∇λ̂·∇w/μ (a bulk Laplacian off the membrane).
 
 ``--pencil C,THETA,ALPHA`` replaces the λ̂ block by the one-pencil half-order inverse of
@@ -89,7 +88,7 @@ def main() -> None:
     ap.add_argument("--eig", action="store_true")
     ap.add_argument("--amg-opts", default="", metavar="'k=v ...'",
                     help="--u-amg: PETSc options for the A V-cycles (prefix amg_u_, no leading -), e.g. "
-                    "'pc_hypre_boomeramg_nodal_coarsen=6 pc_hypre_boomeramg_vec_interp_variant=2'")
+                    "'pc_hypre_boomeramg_strong_threshold=0.5 pc_hypre_boomeramg_max_iter=2'")
     ap.add_argument("--pencil", default=None, metavar="C,THETA,ALPHA",
                     help="the λ̂ block by the one-pencil half-order inverse (sparse solves; see PencilSchur)")
     ap.add_argument("--poles", type=float, default=1.0, metavar="K",
