@@ -1,7 +1,8 @@
 """Block preconditioners for the implicit coupled system (docs/implicit.md, issue 12).
 
     .venv/bin/python benchmarks/coupled_blocks.py [--dim 2|3] [--h H] [--eps EPS] [--dt DT]
-        [--Ca CA] [--order membrane|flow] [--flow lu|schur-amg|pencil [--u-amg]] [--direct] [--opts "k=v ..."]
+        [--Ca CA] [--order membrane|flow] [--flow lu|schur-amg|pencil [--u-amg] [--inner-rtol R]]
+        [--direct] [--opts "k=v ..."]
 
 Assembles the Jacobian of the first Newton iteration (from the initial state) on
 a shear box (walls_periodic; 3D: the small box of tests/test_coupled.py) and
@@ -12,7 +13,8 @@ the flow group one application of a Schur fieldsplit (u | p̂, λ̂) with
 BoomerAMG on u and ``selfp`` + Jacobi on the Schur complement (options of the
 flow group under the prefix ``fieldsplit_flow_``, settable with ``--opts``); ``--flow pencil``
 makes it one application of the lower Schur factorization of benchmarks/flow_schur.py with
-the one-pencil (p̂, λ̂) block (``--u-amg``: A by one BoomerAMG V-cycle).
+the one-pencil (p̂, λ̂) block (``--u-amg``: A by one BoomerAMG V-cycle; ``--inner-rtol R``: an
+inner FGMRES on the flow group to R instead of one application).
 ``--direct``: a MUMPS LU of the whole system instead. Prints the outer
 iterations, seconds and the true relative residual. Serial.
 """
@@ -153,7 +155,8 @@ def main() -> None:
 
 
 def pencil_flow(sub, A, step, cfg, indices, IS, u_amg, comm, inner_rtol=None) -> None:
-    """The flow group as one application of a lower Schur factorization (u | p̂, λ̂): A by LU (or
+    """The flow group as one application (``inner_rtol``: an inner FGMRES to that tolerance) of a
+    lower Schur factorization (u | p̂, λ̂): A by LU (or
     one BoomerAMG V-cycle, strong threshold 0.5), the (p̂, λ̂) block by flow_schur.PencilSchur
     (c = 4, θ = 0.3, α = 1, block lower triangular with the exact S_λp; docs/implicit.md)."""
     import ufl
