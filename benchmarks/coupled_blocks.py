@@ -162,7 +162,7 @@ def pencil_flow(sub, A, step, cfg, indices, IS, u_amg, comm, inner_rtol=None) ->
     import ufl
     from dolfinx import fem
 
-    from flow_schur import PencilSchur, candidate, schur_terms
+    from flow_schur import PencilSchur, candidate, lower_schur, schur_terms
 
     gf = indices(FLOW)
     fl = IS(gf)
@@ -180,30 +180,14 @@ def pencil_flow(sub, A, step, cfg, indices, IS, u_amg, comm, inner_rtol=None) ->
         sub.setType("fgmres")
         sub.setTolerances(rtol=inner_rtol, max_it=400)
         sub.setGMRESRestart(400)
-    spc = sub.getPC()
-    spc.setType("fieldsplit")
-    spc.setFieldSplitIS(("u", iu), ("plam", ipl))
-    spc.setFieldSplitType(PETSc.PC.CompositeType.SCHUR)
-    spc.setFieldSplitSchurFactType(PETSc.PC.SchurFactType.LOWER)
-    spc.setFieldSplitSchurPreType(PETSc.PC.SchurPreType.USER, on_pl(-candidate("diag", terms, step.W.mesh.topology.dim)))
-    spc.setUp()
-    ku, ks = spc.getFieldSplitSubKSP()
-    ku.setType("preonly")
-    opts = PETSc.Options()
     if u_amg:
-        opts["amg_u_pc_hypre_boomeramg_strong_threshold"] = 0.5
-        ku.getPC().setType("hypre")
-        ku.setOptionsPrefix("amg_u_")
-        ku.setFromOptions()
-    else:
-        ku.getPC().setType("lu")
-        ku.getPC().setFactorSolverType("mumps")
+        PETSc.Options()["amg_u_pc_hypre_boomeramg_strong_threshold"] = 0.5
+    _, ks = lower_schur(sub.getPC(), iu, ipl, on_pl(-candidate("diag", terms, step.W.mesh.topology.dim)), u_amg)
     pl = indices(("p", "lam"))
     shell = PencilSchur(on_pl, terms, (IS(np.searchsorted(pl, indices(("p",)))),
                                        IS(np.searchsorted(pl, indices(("lam",))))), 4.0, 0.3, 1.0, 1.0, "lu", comm)
     shell.couple(Jf, iu, IS(np.searchsorted(gf, indices(("p",)))), IS(np.searchsorted(gf, indices(("lam",)))),
                  u_amg)
-    ks.setType("preonly")
     ks.getPC().setType("python")
     ks.getPC().setPythonContext(shell)
 

@@ -130,23 +130,7 @@ def main() -> None:
     ksp.setType("fgmres")
     ksp.setTolerances(rtol=1e-8, atol=1e-20, max_it=400)
     ksp.setGMRESRestart(400)
-    pc = ksp.getPC()
-    pc.setType("fieldsplit")
-    pc.setFieldSplitIS(("u", iu), ("plam", ipl))
-    pc.setFieldSplitType(PETSc.PC.CompositeType.SCHUR)
-    pc.setFieldSplitSchurFactType(PETSc.PC.SchurFactType.LOWER)
-    pc.setFieldSplitSchurPreType(PETSc.PC.SchurPreType.USER, Shat)
-    pc.setUp()
-    ku, ks = pc.getFieldSplitSubKSP()
-    for sub, amg in ((ku, a.u_amg), (ks, False)):
-        sub.setType("preonly")
-        if amg:
-            sub.getPC().setType("hypre")
-            sub.setOptionsPrefix("amg_u_")
-            sub.setFromOptions()
-        else:
-            sub.getPC().setType("lu")
-            sub.getPC().setFactorSolverType("mumps")
+    ku, ks = lower_schur(ksp.getPC(), iu, ipl, Shat, a.u_amg)
     if a.pencil is not None:
         c, theta, alpha = (float(v) for v in a.pencil.split(","))
         pl = idx(("p", "lam"))
@@ -279,6 +263,29 @@ def half_order(M, K, c):
 #: (c, θ, shift) of the inverse-form candidates printed by --eig (c = inf: (θM + C)⁻¹ alone)
 INVERSE_FORMS = ((4.0, 0.3, 0.0), (4.0, 0.3, 1.0), (16.0, 0.3, 1.0), (64.0, 0.3, 1.0), (256.0, 0.3, 1.0),
                  (np.inf, 0.3, 1.0), (np.inf, 1.0, 1.0), (64.0, 1.0, 1.0))
+
+
+def lower_schur(pc, iu, ipl, Shat, u_amg: bool):
+    """Make pc a lower Schur factorization (u | p̂, λ̂) preconditioned by the user matrix Shat:
+    A by MUMPS LU or (``u_amg``) one BoomerAMG V-cycle with the options under ``amg_u_``, the
+    Schur block by an LU of Shat. Returns the (u, Schur) sub-KSPs."""
+    pc.setType("fieldsplit")
+    pc.setFieldSplitIS(("u", iu), ("plam", ipl))
+    pc.setFieldSplitType(PETSc.PC.CompositeType.SCHUR)
+    pc.setFieldSplitSchurFactType(PETSc.PC.SchurFactType.LOWER)
+    pc.setFieldSplitSchurPreType(PETSc.PC.SchurPreType.USER, Shat)
+    pc.setUp()
+    ku, ks = pc.getFieldSplitSubKSP()
+    for sub, amg in ((ku, u_amg), (ks, False)):
+        sub.setType("preonly")
+        if amg:
+            sub.getPC().setType("hypre")
+            sub.setOptionsPrefix("amg_u_")
+            sub.setFromOptions()
+        else:
+            sub.getPC().setType("lu")
+            sub.getPC().setFactorSolverType("mumps")
+    return ku, ks
 
 
 class PencilSchur:
