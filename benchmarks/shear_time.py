@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/shear_time.py [--cases 2d-ca36 2d-ca0.05 3d-small] [--window T0 T1]
                                               [--schemes split implicit] [--json out.json]
+                                              [--coupled anderson iterative]
 
 Cases (issue 11, "Cost of a shear time"):
 
@@ -18,7 +19,9 @@ the implicit scheme has grown), so set-up, JIT and the first factorizations are
 not in the numbers. The split scheme's Δt is fixed, so its steps per shear time are
 exactly 1/Δt: it is timed over ``--split-steps`` steps after 10 warm-up steps
 (a full window at Δt = 5·10⁻⁵ would be 12,000 steps). One process per run, serially, on whatever else the machine is
-doing: compare the two schemes of one case, run in one invocation.
+doing: compare the two schemes of one case, run in one invocation. ``--coupled``
+lists the solver.coupled modes the implicit scheme is timed with (default: anderson,
+the default of solver.coupled; "iterative" is the Newton–GMRES of earlier versions).
 """
 from __future__ import annotations
 
@@ -44,13 +47,14 @@ CASES = {
 SPLIT_DT = {"2d-ca36": 4e-4, "2d-ca0.05": 5e-5, "3d-small": 1e-3}
 
 
-def measure(case: str, scheme: str, window: tuple[float, float], split_steps: int = 100) -> dict:
+def measure(case: str, scheme: str, window: tuple[float, float], split_steps: int = 100,
+            coupled: str = "anderson") -> dict:
     path, over = CASES[case]
     if scheme == "split":  # fixed Δt: the cost per step is all there is to measure
         window = (10 * SPLIT_DT[case], (10 + split_steps) * SPLIT_DT[case])
     over = over + ["physics.flow='shear'", f"time.t_end={window[1]}"]
     if scheme == "implicit":
-        over += ["solver.coupling='implicit'", "time.dt='auto'"]
+        over += ["solver.coupling='implicit'", "time.dt='auto'", f"solver.coupled='{coupled}'"]
     else:
         over += ["solver.coupling='split'", f"time.dt={SPLIT_DT[case]}"]
     cfg = config.load(path, over)
@@ -77,6 +81,8 @@ def measure(case: str, scheme: str, window: tuple[float, float], split_steps: in
     span = window[1] - max(window[0], 0.0)
     dofs = {"P1": state.Vp.dofmap.index_map.size_global,
             "system": getattr(stepper, "W", None) and stepper.W.dofmap.index_map.size_global}
+    if scheme == "implicit":
+        scheme = f"implicit/{coupled}"
     return {"case": case, "scheme": scheme, "seconds_per_shear_time": seconds / span,
             "steps_per_shear_time": steps / span, "rejected": rejected, "dofs": dofs, "ranks": comm.size}
 
@@ -87,15 +93,17 @@ def main():
     ap.add_argument("--schemes", nargs="+", default=["split", "implicit"], choices=["split", "implicit"])
     ap.add_argument("--window", nargs=2, type=float, default=[0.2, 0.6])
     ap.add_argument("--split-steps", type=int, default=100)
+    ap.add_argument("--coupled", nargs="+", default=["anderson"], choices=["anderson", "iterative", "direct"])
     ap.add_argument("--json")
     a = ap.parse_args()
     out = []
     for case in a.cases:
-        for scheme in a.schemes:
-            r = measure(case, scheme, tuple(a.window), a.split_steps)
+        runs = [(s, m) for s in a.schemes for m in (a.coupled if s == "implicit" else [None])]
+        for scheme, mode in runs:
+            r = measure(case, scheme, tuple(a.window), a.split_steps, coupled=mode or "anderson")
             out.append(r)
             if MPI.COMM_WORLD.rank == 0:
-                print(f"{case:10s} {scheme:8s} {r['seconds_per_shear_time']:9.1f} s per shear time, "
+                print(f"{case:10s} {r['scheme']:18s} {r['seconds_per_shear_time']:9.1f} s per shear time, "
                       f"{r['steps_per_shear_time']:7.1f} steps per shear time, {r['rejected']} rejected, "
                       f"dofs {r['dofs']}", flush=True)
     if a.json and MPI.COMM_WORLD.rank == 0:

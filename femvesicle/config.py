@@ -184,12 +184,16 @@ class SolverConfig:
                         "composition in one nonlinear system per step (Newton), energy-stable for any Δt "
                         "(docs/implicit.md)",
                         choices=("split", "implicit"))
-    coupled: str = key("iterative", "coupling = implicit: iterative (GMRES preconditioned by a kept MUMPS LU, "
-                       "refactored when GMRES needs many iterations) or direct (MUMPS LU every step)",
-                       choices=("iterative", "direct"))
+    coupled: str = key("anderson", "coupling = implicit, how the nonlinear system is solved. anderson: a kept MUMPS "
+                       "LU of an earlier Jacobian applied once per iteration, accelerated by Anderson mixing, the "
+                       "Jacobian refactored when the iteration stalls (docs/implicit.md, \"Anderson\"); iterative: "
+                       "Newton, GMRES preconditioned by a kept MUMPS LU, refactored when GMRES needs many "
+                       "iterations; direct: Newton, MUMPS LU every iteration",
+                       choices=("anderson", "iterative", "direct"))
     newton_max: int = key(10, "coupling = implicit: Newton iterations per step at most; not converged by then "
                           "is a solver failure (1: one linearized step, accepted as it is); the first step of a run, "
-                          "from the initial state, may take 3 times as many", ge=1)
+                          "from the initial state, may take 3 times as many; with coupled = anderson, 4 iterations "
+                          "(one LU application each) count as one", ge=1)
     newton_tol: float = key(1e-6, "coupling = implicit: Newton stops when max |δφ| of an iteration, or the "
                             "error it leaves (estimated from the contraction), is below this", gt=0)
     area: str = key("multiplier", "coupling = implicit: multiplier (a global tension solved in the step holds "

@@ -38,10 +38,30 @@ Constants. p̂ and λ̂ are fixed at one dof each, near a box corner, far from t
 membrane (``pin``): p is then shifted to zero mean; λ's level is a uniform
 tension, held by the pin, the global part of the area being τ_S's.
 
-Solver (``solver.coupled``): "iterative" (default) = GMRES preconditioned by a
-MUMPS LU of an earlier Jacobian, kept over iterations and steps and refactored when
-GMRES needs more than ``refactor_its`` (8) iterations; "direct" = MUMPS every
-iteration. Options prefix ``coupled_``; the fieldsplit names are forms.coupled.FIELDS
+Solver (``solver.coupled``):
+
+- "anderson" (default): a chord iteration wᵏ⁺¹ = wᵏ − P⁻¹F(wᵏ) with P the MUMPS LU of
+  the Jacobian at an earlier iterate (kept over iterations and steps: one
+  triangular solve and one residual assembly per iteration, no Jacobian assembly),
+  accelerated by Anderson mixing over the last ``ANDERSON_DEPTH`` iterates (Walker &
+  Ni, SINUM 49, 2011). The Jacobian is re-assembled and refactored at the best
+  iterate when, after ``ANDERSON_REFRESH`` iterations on one LU, the last four have
+  not halved the update, after ``ANDERSON_REFRESH_MAX`` in any case, when the
+  iteration diverges, or when Δt is more than
+  ``ANDERSON_DT_FACTOR`` from the Δt of the kept Jacobian. The residual is the exact
+  F, so the converged step is Newton's (same scheme, same energy law); it stops when
+  the chord update max(|δφ|, |δc|) ≤ ``ANDERSON_TOL`` × solver.newton_tol. Measured (2D, ε = 0.05,
+  h = ε/2, Δt = 0.008 from t = 0.2, one process): 2.9 s a step against 13.9 s for
+  "iterative" (docs/implicit.md, "Anderson").
+- "iterative" = Newton, GMRES preconditioned by a MUMPS LU of an earlier Jacobian,
+  kept over iterations and steps and refactored when GMRES needs more than
+  ``refactor_its`` (8) iterations;
+- "direct" = Newton, MUMPS every iteration.
+
+Every mode starts from the linear predictor wⁿ + Δt (wⁿ − wⁿ⁻¹)/(tⁿ − tⁿ⁻¹) (the
+two latest step start times this stepper saw; none on its first step or after a
+re-mesh), not from wⁿ: at Δt = 0.008 on the mesh above the first update falls from
+5.5·10⁻² to 5·10⁻³ (Newton: 3 iterations → 2). Options prefix ``coupled_``; the fieldsplit names are forms.coupled.FIELDS
 (index sets per field). Why 8: with c, ω_c, b̃ in the system the LU has 72 % more
 entries (shear_2d: 11.0·10⁶ against 6.4·10⁶), so each GMRES iteration costs more; at
 Δt = 0.01 on shear_2d (h = 0.1) a step took 1.14 s with 8, 1.56 s with 15, 2.36 s with
@@ -69,6 +89,27 @@ from femvesicle.solvers import DIRECT, LinearSystem, Projector, Record, SolverEr
 log = logging.getLogger("femvesicle")
 
 ITERATIVE = lagged_lu(rtol=1e-10, atol=1e-14)
+#: solver.coupled = "anderson": iterations (one LU application each) per solver.newton_max
+ANDERSON_PER_NEWTON = 4
+#: the mixing depth: differences of the last iterates kept
+ANDERSON_DEPTH = 5
+#: refactor when, after at least this many iterations on one LU, the last four did
+#: not halve the update (a contraction above 0.84 an iteration: four more cost less
+#: than the 0.7 s assembly and 3.4 s factorization of the mesh in the module docstring)
+ANDERSON_REFRESH = 8
+#: ... or after this many on one LU in any case
+ANDERSON_REFRESH_MAX = 24
+#: ... or when the update grows past this multiple of the smallest since the refactorization
+ANDERSON_DIVERGED = 10.0
+#: ... or when Δt / Δt of the kept Jacobian leaves [1/F, F]
+ANDERSON_DT_FACTOR = 2.0
+#: the Anderson iteration stops when its update is below this × solver.newton_tol. Why:
+#: it converges linearly (0.2–0.5 an iteration), so the error its last update leaves is
+#: ~ρ|δ| where Newton's is ~|δ|²; and ∫ζ(φ)c, conserved by each Newton update to first
+#: order, is conserved by a chord update only up to (J − P)δ. At newton_tol itself the
+#: quiescent test (tests/test_coupled.py) lost 1.1·10⁻⁸ of ∫ζ(φ)c relative in six steps,
+#: Newton 1.7·10⁻¹⁰; one more order costs ~2 iterations (0.3 s of ~3 s a step).
+ANDERSON_TOL = 0.1
 #: the first step of a run (from the initial state) may take this many times solver.newton_max
 INITIAL_LAYER_NEWTON = 3
 PREFIX = "coupled_"
@@ -158,7 +199,8 @@ class ImplicitCoupled:
                                    qdeg=quadrature_degree(state.degree) or 2 * state.degree + 4,
                                    u_inflow=None if mpc is not None else self.u_wall, degree=state.degree)
         J = ufl.derivative(F, self.w, ufl.TrialFunction(W))
-        iterative = cfg.solver.coupled == "iterative"
+        self.mode = cfg.solver.coupled
+        iterative = self.mode == "iterative"
         self.system = LinearSystem(
             fem.form(J), fem.form(-F), self.space, PREFIX, ITERATIVE if iterative else DIRECT, bcs=bcs,
             fields=(state.u, self.p_hat, state.phi, state.omega, state.g, self.lam_hat, state.c, state.omega_c,
@@ -166,7 +208,14 @@ class ImplicitCoupled:
             splits=forms.FIELDS,
             lag={"max_age": 10**9, "max_its": refactor_its} if iterative else None)
         self.newton_max, self.newton_tol = cfg.solver.newton_max, cfg.solver.newton_tol
+        #: iterations a step (after the first) may take before it is a solver failure
+        if self.newton_max == 1 and self.mode == "anderson":
+            self.mode = "direct"  # one linearized step is a Newton step (a chord step would be P's, not J's)
+        self.iteration_limit = self.newton_max * (ANDERSON_PER_NEWTON if self.mode == "anderson" else 1)
         self.newton_its = 0
+        self.refreshes = 0  # Jacobian assemblies with solver.coupled = "anderson"
+        self._jac_dt = None  # Δt of the Jacobian whose LU is kept (anderson); None: refactor
+        self._starts = []  # (t, iterate at the start) of the two latest step start times: the predictor
         self.multiplier = cfg.solver.area == "multiplier"
         self.tau_S = 0.0
         phi_w = ufl.split(self.w)[forms.FIELDS.index("phi")]
@@ -194,8 +243,9 @@ class ImplicitCoupled:
         return self._sum(self._S)
 
     def advance(self, dt: float) -> Record:
-        """One step n → n+1 of length dt: Newton on the fully implicit coupled system
-        with the exact (UFL) Jacobian, the area multiplier solved in each iteration.
+        """One step n → n+1 of length dt: the fully implicit coupled system solved by
+        Newton with the exact (UFL) Jacobian or by the Anderson-accelerated chord
+        iteration (module docstring), the area multiplier solved in each iteration.
         Raises SolverError with the State untouched."""
         t0 = time.perf_counter()
         s, sys, Re = self.state, self.system, self.cfg.physics.Re
@@ -205,12 +255,50 @@ class ImplicitCoupled:
         sys.gather(self.w)  # the iterate starts at the State (u on the walls: the wall velocity)
         fem.set_bc(self.w.vector, [self._wall_bc])
         self.w.x.scatter_forward()
+        start = self.w.x.array.copy()
+        self._predict(start, dt)
         maps = np.concatenate([sys._maps[forms.FIELDS.index(n)] for n in ("phi", "c")])
-        tau_S = self.tau_S
-        rec = Record()
         # the first step of a run starts from the analytic profile, not a solution of the
         # scheme: an initial layer, where τ_S swings far from 0 (docs/implicit.md)
-        n_max = INITIAL_LAYER_NEWTON * self.newton_max if s.step == 0 and self.newton_max > 1 else self.newton_max
+        n_max = self.iteration_limit * (INITIAL_LAYER_NEWTON if s.step == 0 and self.newton_max > 1 else 1)
+        if self.mode == "anderson":
+            try:
+                rec, k, tau_S = self._anderson(tau_pen, maps, n_max, dt)
+            except SolverError:
+                self._jac_dt = None  # the retry refactors
+                raise
+        else:
+            rec, k, tau_S = self._newton(tau_pen, maps, n_max, dt)
+        self.newton_its, self.tau_S = k, tau_S
+        if not s.comm.allreduce(bool(np.isfinite(self.w.x.array).all()), op=MPI.LAND):
+            raise SolverError("coupled step: non-finite iterate; the state is left at the previous step")
+        self._remember_start(start)
+        sys.store(self.w)
+        mean = self._sum(self._p_integral) / self._volume
+        s.p.x.array[:] = (self.p_hat.x.array - mean) / Re
+        s.lam.x.array[:] = self.lam_hat.x.array / Re
+        rec.seconds = time.perf_counter() - t0
+        return rec
+
+    def _predict(self, start: np.ndarray, dt: float) -> None:
+        """The first iterate wⁿ + Δt (wⁿ − wⁿ⁻¹)/(tⁿ − tⁿ⁻¹) from the latest earlier start
+        time (a retry after a rejection has the same start time as the attempt: it
+        extrapolates from the step before); wⁿ where there is none."""
+        t = self.state.t
+        older = [(tp, w) for tp, w in self._starts if tp < t and len(w) == len(start)]
+        if older:
+            tp, w = older[-1]
+            self.w.x.array[:] = start + (dt / (t - tp)) * (start - w)
+
+    def _remember_start(self, start: np.ndarray) -> None:
+        t = self.state.t
+        self._starts = [(tp, w) for tp, w in self._starts if tp < t][-1:] + [(t, start)]
+
+    def _newton(self, tau_pen: float, maps, n_max: int, dt: float):
+        """Newton from the iterate in ``w``; returns (Record, iterations, τ_S)."""
+        s, sys = self.state, self.system
+        tau_S = self.tau_S
+        rec = Record()
         previous = np.inf
         for k in range(n_max):
             self.tau.value = tau_pen + tau_S
@@ -230,14 +318,87 @@ class ImplicitCoupled:
                 raise SolverError(f"coupled step: Newton did not converge in {n_max} iterations "
                                   f"(last change of phi or c {change:.3g} > solver.newton_tol = {self.newton_tol:g}) "
                                   f"at t = {s.t:.6g}, dt = {dt:g}; reduce time.dt")
-        self.newton_its, self.tau_S = k + 1, tau_S
-        if not s.comm.allreduce(bool(np.isfinite(self.w.x.array).all()), op=MPI.LAND):
-            raise SolverError("coupled step: non-finite iterate; the state is left at the previous step")
-        sys.store(self.w)
-        mean = self._sum(self._p_integral) / self._volume
-        s.p.x.array[:] = (self.p_hat.x.array - mean) / Re
-        s.lam.x.array[:] = self.lam_hat.x.array / Re
-        rec.seconds = time.perf_counter() - t0
+        return rec, k + 1, tau_S
+
+    def _anderson(self, tau_pen: float, maps, n_max: int, dt: float):
+        """The chord iteration on the kept LU with Anderson mixing (module docstring), from
+        the iterate in ``w``; returns (Record, iterations, τ_S). The mixed quantity is
+        (w, τ_S), the residual its chord update (δw, δτ), in the Euclidean norm of the
+        owned dofs (the same on any number of ranks)."""
+        s, sys, comm = self.state, self.system, self.state.comm
+        n_own = self.W.dofmap.index_map.size_local * self.W.dofmap.index_map_bs
+        tau_S = self.tau_S
+        rec = Record()
+        refresh = self._jac_dt is None or not 1.0 / ANDERSON_DT_FACTOR <= dt / self._jac_dt <= ANDERSON_DT_FACTOR
+        X, G = [], []  # iterates (w, τ_S) and their updates, newest last
+        best, best_x, since, column, changes = np.inf, None, 0, False, []
+        for k in range(n_max):
+            if refresh:
+                if best_x is not None:  # restart from the best iterate
+                    self.w.x.array[:], tau_S = best_x[:-1], best_x[-1]
+                self.tau.value = tau_pen + tau_S
+                sys.assemble_matrix()  # a new matrix state: the next solve refactors (preonly)
+                self._jac_dt, self.refreshes = dt, self.refreshes + 1
+                X, G, best, best_x, since, column, refresh, changes = [], [], np.inf, None, 0, False, False, []
+            self.tau.value = tau_pen + tau_S
+            sys.assemble_rhs()
+            d_tau = 0.0
+            if self.multiplier:
+                if not column:  # x₁ = P⁻¹(−∂F/∂τ), once per step and LU
+                    rec = rec + self._column_solve()
+                    column = True
+            rec = rec + sys.solve("coupled step", guess="zero")
+            f = sys.w.x.array.copy()
+            if self.multiplier:
+                d_tau = (s.S0 - self._sum(self._S_w) - self._sum(self._ell_0)) / self._sum(self._ell_1)
+                f += d_tau * self._x1.x.array
+            change = comm.allreduce(float(np.abs(f[maps]).max()), op=MPI.MAX)
+            log.debug("coupled Anderson %d: max |dphi|, |dc| %.3e, tau_S %.6g", k + 1, change, tau_S + d_tau)
+            if change <= ANDERSON_TOL * self.newton_tol:
+                self.w.x.array[:] += f
+                return rec, k + 1, tau_S + d_tau
+            x = np.append(self.w.x.array, tau_S)
+            g = np.append(f, d_tau)
+            if change < best:
+                best, best_x = change, x.copy()
+            since += 1
+            changes.append(change)
+            stalled = since >= ANDERSON_REFRESH and change > 0.5 * changes[-5]
+            if stalled or since >= ANDERSON_REFRESH_MAX or change > ANDERSON_DIVERGED * best:
+                refresh = True
+                continue
+            X, G = (X + [x])[-(ANDERSON_DEPTH + 1):], (G + [g])[-(ANDERSON_DEPTH + 1):]
+            x_new = x + g
+            if len(X) > 1:
+                dG = [G[j + 1] - G[j] for j in range(len(G) - 1)]
+                dX = [X[j + 1] - X[j] for j in range(len(X) - 1)]
+                own = np.r_[np.arange(n_own), len(x) - 1]  # the owned dofs and τ_S
+                M = np.array([[a[own] @ b[own] for b in dG] for a in dG])
+                r = np.array([a[own] @ g[own] for a in dG])
+                M, r = comm.allreduce(M, op=MPI.SUM), comm.allreduce(r, op=MPI.SUM)
+                if comm.size > 1:  # τ_S is on every rank: count it once
+                    M -= (comm.size - 1) * np.outer([a[-1] for a in dG], [a[-1] for a in dG])
+                    r -= (comm.size - 1) * np.array([a[-1] * g[-1] for a in dG])
+                gamma = np.linalg.lstsq(M, r, rcond=1e-12)[0]
+                for gj, a, b in zip(gamma, dX, dG):
+                    x_new -= gj * (a + b)
+            self.w.x.array[:], tau_S = x_new[:-1], x_new[-1]
+        raise SolverError(f"coupled step: the Anderson iteration did not converge in {n_max} iterations "
+                          f"({self.refreshes} Jacobians so far; last change of phi or c {change:.3g} > "
+                          f"solver.newton_tol = {self.newton_tol:g}) at t = {s.t:.6g}, dt = {dt:g}; reduce time.dt")
+
+    def _column_solve(self) -> Record:
+        """x₁ = J⁻¹(−∂F/∂τ) into ``_x1`` (J: the system's matrix); the rhs ``b`` is kept."""
+        sys = self.system
+        sys.b.copy(self._b0)
+        self.space.rhs(self._e_form, self._e)  # −∂F/∂τ (zero on every Dirichlet row)
+        sys.b, self._e = self._e, sys.b
+        try:
+            rec = sys.solve("coupled step (area multiplier column)", guess="zero")
+        finally:
+            sys.b, self._e = self._e, sys.b
+        self._x1.x.array[:] = sys.w.x.array
+        self._b0.copy(sys.b)
         return rec
 
     def _newton_step(self) -> Record:
@@ -248,15 +409,7 @@ class ImplicitCoupled:
         sys.assemble_rhs()
         if not self.multiplier:
             return sys.solve("coupled step", guess="zero")
-        sys.b.copy(self._b0)
-        self.space.rhs(self._e_form, self._e)  # −∂F/∂τ (zero on every Dirichlet row)
-        sys.b, self._e = self._e, sys.b
-        try:
-            rec = sys.solve("coupled step (area multiplier column)", guess="zero")
-        finally:
-            sys.b, self._e = self._e, sys.b
-        self._x1.x.array[:] = sys.w.x.array
-        self._b0.copy(sys.b)
+        rec = self._column_solve()
         rec = rec + sys.solve("coupled step", guess="zero")
         # S(φᵏ) + ∫ω_S(φᵏ)(δφ₀ + δτ δφ₁) = S₀
         self._d_tau = (s.S0 - self._sum(self._S_w) - self._sum(self._ell_0)) / self._sum(self._ell_1)

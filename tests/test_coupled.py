@@ -205,7 +205,7 @@ def test_coupled_step_p2_and_3d(dim, degree):
     phi0, m0 = integral(st, st.phi), integral(st, surface_mass(st, cfg))
     for dt in ((0.02,) if dim == 2 else (1e-5, 1e-3)):
         step.advance(dt)  # (the composition step counts state.step: the second is no initial layer)
-        assert step.newton_its < cfg.solver.newton_max
+        assert step.newton_its < step.iteration_limit
     assert abs(step.area() / st.S0 - 1) < 1e-8
     assert abs(integral(st, st.phi) - phi0) <= 1e-9 * abs(phi0)
     assert abs(integral(st, surface_mass(st, cfg)) - m0) <= 1e-8 * abs(m0)  # to Newton's tolerance
