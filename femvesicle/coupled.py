@@ -216,6 +216,9 @@ class ImplicitCoupled:
         self.refreshes = 0  # Jacobian assemblies with solver.coupled = "anderson"
         self._jac_dt = None  # Δt of the Jacobian whose LU is kept (anderson); None: refactor
         self._starts = []  # (t, iterate at the start) of the two latest step start times: the predictor
+        # the predictor's earlier start as Functions of the State's spaces (checkpoints)
+        self._pred = [fem.Function(f.function_space, name=f"predictor_{n}")
+                      for f, n in zip(self.system.fields, forms.FIELDS)]
         self.multiplier = cfg.solver.area == "multiplier"
         self.tau_S = 0.0
         phi_w = ufl.split(self.w)[forms.FIELDS.index("phi")]
@@ -284,11 +287,10 @@ class ImplicitCoupled:
         """The first iterate wⁿ + Δt (wⁿ − wⁿ⁻¹)/(tⁿ − tⁿ⁻¹) from the latest earlier start
         time (a retry after a rejection has the same start time as the attempt: it
         extrapolates from the step before); wⁿ where there is none."""
-        t = self.state.t
-        older = [(tp, w) for tp, w in self._starts if tp < t and len(w) == len(start)]
-        if older:
-            tp, w = older[-1]
-            self.w.x.array[:] = start + (dt / (t - tp)) * (start - w)
+        prev = self._earlier_start()
+        if prev is not None:
+            tp, w = prev
+            self.w.x.array[:] = start + (dt / (self.state.t - tp)) * (start - w)
 
     def _remember_start(self, start: np.ndarray) -> None:
         t = self.state.t
@@ -415,6 +417,33 @@ class ImplicitCoupled:
         self._d_tau = (s.S0 - self._sum(self._S_w) - self._sum(self._ell_0)) / self._sum(self._ell_1)
         sys.w.x.array[:] += self._d_tau * self._x1.x.array
         return rec
+
+    def _earlier_start(self):
+        """(t, iterate) of the latest start before the State's time, or None."""
+        older = [(tp, w) for tp, w in self._starts if tp < self.state.t]
+        return older[-1] if older else None
+
+    def predictor_state(self) -> tuple[dict, float | None]:
+        """What the next step's predictor reads, for a checkpoint: the earlier start as
+        Functions named ``predictor_<field>`` and its time (None: no predictor, the
+        Functions are zero)."""
+        prev = self._earlier_start()
+        for f, m in zip(self._pred, self.system._maps):
+            f.x.array[:] = prev[1][m] if prev is not None else 0.0
+        return {f.name: f for f in self._pred}, (prev[0] if prev is not None else None)
+
+    def load_predictor(self, functions: dict, t: float) -> None:
+        """Take back :meth:`predictor_state` (Functions on the same spaces, by name)."""
+        w = np.zeros_like(self.w.x.array)
+        for f, m in zip(self._pred, self.system._maps):
+            f.x.array[:] = functions[f.name].x.array
+            f.x.scatter_forward()
+            w[m] = f.x.array
+        self._starts = [(float(t), w)]
+
+    def forget_jacobian(self) -> None:
+        """The next step assembles and factors a new Jacobian (anderson), as a new stepper does."""
+        self._jac_dt = None
 
     def history(self) -> list[fem.Function]:
         """Functions beyond the State that the next step reads (for snapshots and checkpoints)."""

@@ -16,7 +16,8 @@ Long runs (README, "Long runs").
   estimated memory with the machine's; too large is refused (MeshTooLarge) unless ``force``.
 - Checkpoints (``output.checkpoint_every`` steps, and at the end of the run) go to
   ``RUN_DIR/checkpoints/`` (femvesicle.checkpoint: atomic, the newest two kept): the State,
-  the stepper's ``history()`` Functions, its scalar ``tau_S`` (implicit coupling), the Δt
+  the stepper's ``history()`` Functions, its scalar ``tau_S`` and its first-iterate
+  predictor (implicit coupling: ImplicitCoupled.predictor_state), the Δt
   controller (StepControl.state_dict and its predictor history as Functions), the loop's
   step k, time t and next output index j, the re-mesh count, the diagnostics.csv rows and
   field files written, and the resolved configuration. The field file is closed before
@@ -318,6 +319,8 @@ class _Run:
         restore_history(self.steps, [extra[n] for n in st["history"]])
         if st.get("tau_S") is not None:
             self.steps.tau_S = float(st["tau_S"])
+        if st.get("predictor_t") is not None:  # (a checkpoint from before the predictor has none)
+            self.steps.load_predictor(extra, st["predictor_t"])
         self.control.load_state_dict(meta["control"], extra)
 
     def n_steps(self) -> int | None:
@@ -435,13 +438,18 @@ class _Run:
         names = [f"stepper_{i}_{f.name}" for i, f in enumerate(hist)]
         extra = dict(zip(names, hist))
         extra.update(self.control.history_functions())
+        predictor_t = None
+        if hasattr(self.steps, "predictor_state"):
+            funcs, predictor_t = self.steps.predictor_state()
+            if predictor_t is not None:
+                extra.update(funcs)
         cfg = self.cfg
         meta = {"reason": reason, "mode": run_mode(cfg), "config": cfg.to_toml(), "config_hash": config_hash(cfg),
                 "loop": {"k": self.k, "t": self.t, "j": self.j},
                 "output": {"csv_rows": writer.csv_rows, "xdmf_files": files},
                 "control": self.control.state_dict(),
                 "stepper": {"class": type(self.steps).__name__, "history": names,
-                            "tau_S": getattr(self.steps, "tau_S", None)},
+                            "tau_S": getattr(self.steps, "tau_S", None), "predictor_t": predictor_t},
                 "remesh": {"count": self.remeshes,
                            "last_step": self.policy.last_step if self.policy is not None else None},
                 "ranks": self.state.comm.size}

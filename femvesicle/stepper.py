@@ -180,4 +180,7 @@ def fresh_preconditioners(stepper) -> int:
     systems = linear_systems(stepper)
     for s in systems:
         s.lag.force()
+    forget = getattr(stepper, "forget_jacobian", None)  # a kept Jacobian (coupled anderson) too
+    if forget is not None:
+        forget()
     return len(systems)
