@@ -61,7 +61,9 @@ Solver (``solver.coupled``):
 Every mode starts from the linear predictor wⁿ + Δt (wⁿ − wⁿ⁻¹)/(tⁿ − tⁿ⁻¹) (the
 two latest step start times this stepper saw; none on its first step or after a
 re-mesh), not from wⁿ: at Δt = 0.008 on the mesh above the first update falls from
-5.5·10⁻² to 5·10⁻³ (Newton: 3 iterations → 2). Options prefix ``coupled_``; the fieldsplit names are forms.coupled.FIELDS
+5.5·10⁻² to 5·10⁻³ (Newton: 3 iterations → 2).
+
+Options prefix ``coupled_``; the fieldsplit names are forms.coupled.FIELDS
 (index sets per field). Why 8: with c, ω_c, b̃ in the system the LU has 72 % more
 entries (shear_2d: 11.0·10⁶ against 6.4·10⁶), so each GMRES iteration costs more; at
 Δt = 0.01 on shear_2d (h = 0.1) a step took 1.14 s with 8, 1.56 s with 15, 2.36 s with
