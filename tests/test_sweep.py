@@ -217,14 +217,18 @@ def test_example_sweep_files_load():
             assert all(p.cfg.output.checkpoint_every > 0 for p in swp.points), f
             if f.stem.startswith(("v3", "v4")):  # the phase diagrams: 3D, at least 3 x 5 points
                 assert len(swp.points) >= 15 and all(p.cfg.mesh.dim == 3 for p in swp.points), f
-        v2 = sw.load_sweep(ROOT / "configs" / "sweeps" / "v2_2d.toml")
-        # section 3.2's three vesicles (MODEL.md V2): (d2, a_ld, Cn), at Ca = 36
-        assert sorted((p.cfg.vesicle.axes[1], p.cfg.composition.a_ld, p.cfg.physics.Cn) for p in v2.points) == [
-            (0.25, 0.5, 8.0), (0.35, 0.6, 2.0), (0.7, 0.7, 0.2)]
-        assert all(p.cfg.physics.Ca == 36 and p.cfg.mesh.dim == 2 for p in v2.points)
-        # the profile-tail reset only for the tank-treading d2 = 0.7 (docs/paper_cases.md)
-        assert {p.cfg.vesicle.axes[1]: p.cfg.interface.reinit_every for p in v2.points} == {0.7: 0.05, 0.35: 0.0,
-                                                                                             0.25: 0.0}
+        for name, eps in (("v2_2d", 0.1), ("v2_2d_eps005", 0.05)):
+            v2 = sw.load_sweep(ROOT / "configs" / "sweeps" / f"{name}.toml")
+            # section 3.2's three vesicles (MODEL.md V2): (d2, a_ld, Cn), at Ca = 36
+            assert sorted((p.cfg.vesicle.axes[1], p.cfg.composition.a_ld, p.cfg.physics.Cn) for p in v2.points) == [
+                (0.25, 0.5, 8.0), (0.35, 0.6, 2.0), (0.7, 0.7, 0.2)], name
+            assert all(p.cfg.physics.Ca == 36 and p.cfg.mesh.dim == 2 for p in v2.points)
+            # the issue's eps = 0.05 at h = eps/2; eps = h = 0.1 for the coarse analogue
+            assert all(p.cfg.interface.eps_phi == p.cfg.interface.eps_c == eps for p in v2.points), name
+            assert all(p.cfg.mesh.h_membrane == (0.025 if eps == 0.05 else 0.1) for p in v2.points), name
+            # the profile-tail reset only for the tank-treading d2 = 0.7 (docs/paper_cases.md)
+            assert {p.cfg.vesicle.axes[1]: p.cfg.interface.reinit_every for p in v2.points} == {
+                0.7: 0.05, 0.35: 0.0, 0.25: 0.0}, name
     finally:
         os.chdir(cwd)
     os.chdir("/")
