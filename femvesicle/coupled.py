@@ -216,6 +216,7 @@ class ImplicitCoupled:
         self.iteration_limit = self.newton_max * (ANDERSON_PER_NEWTON if self.mode == "anderson" else 1)
         self.newton_its = 0
         self.refreshes = 0  # Jacobian assemblies with solver.coupled = "anderson"
+        self.steps_done = self.iterations_done = 0  # successful advance() calls, their iterations
         self._jac_dt = None  # Δt of the Jacobian whose LU is kept (anderson); None: refactor
         self._starts = []  # (t, iterate at the start) of the two latest step start times: the predictor
         # the predictor's earlier start as Functions of the State's spaces (checkpoints)
@@ -275,6 +276,7 @@ class ImplicitCoupled:
         else:
             rec, k, tau_S = self._newton(tau_pen, maps, n_max, dt)
         self.newton_its, self.tau_S = k, tau_S
+        self.steps_done, self.iterations_done = self.steps_done + 1, self.iterations_done + k
         if not s.comm.allreduce(bool(np.isfinite(self.w.x.array).all()), op=MPI.LAND):
             raise SolverError("coupled step: non-finite iterate; the state is left at the previous step")
         self._remember_start(start)
@@ -442,6 +444,12 @@ class ImplicitCoupled:
             f.x.scatter_forward()
             w[m] = f.x.array
         self._starts = [(float(t), w)]
+
+    def summary(self) -> str:
+        """One line for the run log: steps, iterations and (anderson) Jacobians of this stepper."""
+        what = f", {self.refreshes} Jacobians factored" if self.mode == "anderson" else ""
+        return (f"coupled ({self.mode}): {self.steps_done} steps, {self.iterations_done} iterations{what} "
+                f"(since this stepper was built)")
 
     def forget_jacobian(self) -> None:
         """The next step assembles and factors a new Jacobian (anderson), as a new stepper does."""

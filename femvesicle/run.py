@@ -398,6 +398,8 @@ class _Run:
             self.checkpoint(writer, "end", required=False)
         if auto:
             logger.info("adaptive dt: %d steps accepted, %d rejected", ctrl.accepted, ctrl.rejected)
+        if hasattr(self.steps, "summary"):
+            logger.info("%s", self.steps.summary())
 
     # ------------------------------------------------------------ stops
     def _signals(self, signals, writer) -> None:
