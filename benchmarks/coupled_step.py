@@ -5,18 +5,21 @@
     python benchmarks/coupled_step.py --config configs/sec32_d070_small.toml [--steps N]
     python benchmarks/coupled_step.py --coupling implicit --config configs/shear_2d.toml --eps 0.05 --h 0.025
     python benchmarks/coupled_step.py --coupling implicit --small3d --h 0.25 --eps 0.125 [--dt DT]
+                                      [--coupled anderson|iterative|direct]
     mpirun -n 2 python benchmarks/coupled_step.py --dim 3
 
 Both modes also print the "unit" of issue 12 — one P1 Poisson solve (CG +
 BoomerAMG, rtol 1e-8, assembly included) on the same mesh in the same process —
 the step in units, and the peak resident memory (max over ranks).
 
-``--coupling implicit``: the implicit coupled step (femvesicle.coupled) with its
-default solver (GMRES + lagged MUMPS LU); the first step, from the analytic
+``--coupling implicit``: the implicit coupled step (femvesicle.coupled) with the
+solver.coupled of ``--coupled`` (default: the config's, "anderson" unless set); the
+state's t and step advance as in a run (the first-iterate predictor reads them); the first step, from the analytic
 profile, is taken at Δt = 10⁻⁵ (as time.dt = "auto" does), Δt then grows 1.5× a step
 up to ``--dt`` (untimed: a jump to 5·10⁻³ from the profile makes Newton diverge),
 then ``--steps`` steps at ``--dt`` are timed: seconds, Newton iterations, GMRES iterations
-and LU factorizations per step.
+and LU factorizations per step (anderson: "Newton its" are its iterations, one LU
+application each).
 
 Prints one table (rank 0). Times are wall-clock maxima over ranks, averaged over
 the steps after the first (which includes JIT, first factorizations and AMG set-ups);
@@ -49,6 +52,8 @@ def main():
     ap.add_argument("--boundary", default=None, help="physics.boundary")
     ap.add_argument("--fluid", default=None, help="solver.fluid (iterative or direct)")
     ap.add_argument("--coupling", choices=("split", "implicit"), default="split")
+    ap.add_argument("--coupled", choices=("anderson", "iterative", "direct"), default=None,
+                    help="implicit: solver.coupled (default: the config's)")
     ap.add_argument("--small3d", action="store_true", help="the small 3D shear box of tests/test_coupled.py "
                     "(box [1.2, 1, 1], axes [0.6, 0.45, 0.45], h_bulk max(0.5, 2h), band 0.25)")
     ap.add_argument("--eps", type=float, default=None, help="eps_phi = eps_c (default: the config's)")
@@ -82,6 +87,8 @@ def main():
         over += [f"interface.eps_phi={args.eps}", f"interface.eps_c={args.eps}"]
     if args.coupling == "implicit":
         over += ["solver.coupling='implicit'", "physics.boundary='walls_periodic'"]
+        if args.coupled:
+            over += [f"solver.coupled='{args.coupled}'"]
     cfg = config.load(args.config, overrides=over)
     h, dim = cfg.mesh.h_membrane, cfg.mesh.dim
     mesh, _, ft = mesh_from_config(comm, cfg)
@@ -200,14 +207,19 @@ def implicit(st, cfg, nsteps: int, dt: float, unit: float) -> None:
     comm = st.comm
     step = ImplicitCoupled(st, cfg)
     warm = 1e-5
+    def advance(h):
+        rec = step.advance(h)
+        st.t, st.step = st.t + h, st.step + 1  # as the run loop does
+        return rec
+
     while warm < dt:  # Δt grows by at most 1.5× a step, as time.dt = "auto" lets it (untimed)
-        step.advance(warm)
+        advance(warm)
         warm *= 1.5
     rows = []
     for _ in range(nsteps):
         comm.barrier()
         t0 = time.perf_counter()
-        rec = step.advance(dt)
+        rec = advance(dt)
         rows.append((comm.allreduce(time.perf_counter() - t0, op=MPI.MAX), step.newton_its, rec.iterations,
                      rec.factorizations))
     r = np.array(rows, dtype=float)
@@ -215,7 +227,8 @@ def implicit(st, cfg, nsteps: int, dt: float, unit: float) -> None:
     if comm.rank == 0:
         print(f"implicit coupled step, {st.dim}D, {comm.size} rank(s), h_membrane {cfg.mesh.h_membrane}, "
               f"eps {cfg.interface.eps_phi}, {mesh.topology.index_map(st.dim).size_global} cells, dt {dt:g}; "
-              f"{step.W.dofmap.index_map.size_global} dofs (P1 {st.V.dofmap.index_map.size_global})")
+              f"{step.W.dofmap.index_map.size_global} dofs (P1 {st.V.dofmap.index_map.size_global}), "
+              f"solver.coupled = {step.mode}")
         print(f"  per step (mean of {nsteps}): {r[:, 0].mean():.2f} s, {r[:, 1].mean():.1f} Newton its, "
               f"{r[:, 2].mean():.1f} GMRES its (composition included), {r[:, 3].mean():.1f} factorizations")
     report_units(comm, r[:, 0].mean() if comm.rank == 0 else None, unit)
