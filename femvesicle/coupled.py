@@ -296,6 +296,16 @@ class ImplicitCoupled:
             tp, w = prev
             self.w.x.array[:] = start + (dt / (self.state.t - tp)) * (start - w)
 
+    def shift_phi(self, delta: np.ndarray) -> None:
+        """φ of the State was changed between steps by ``delta`` (all local dofs; the tail
+        reinitialization): add it to the remembered starts too, so that the predictor
+        extrapolates the steps' own change, not the reset (as StepControl.shift does for
+        the error estimate): a reset of max |Δφ| 0.15 followed by a step 7× longer than
+        the last would put the first iterate ~1 off in φ."""
+        m = self.system._maps[forms.FIELDS.index("phi")]
+        for _, w in self._starts:
+            w[m] += delta
+
     def _remember_start(self, start: np.ndarray) -> None:
         t = self.state.t
         self._starts = [(tp, w) for tp, w in self._starts if tp < t][-1:] + [(t, start)]
