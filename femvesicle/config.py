@@ -194,8 +194,9 @@ class SolverConfig:
                           "is a solver failure (1: one linearized step, accepted as it is); the first step of a run, "
                           "from the initial state, may take 3 times as many; with coupled = anderson, 4 iterations "
                           "(one LU application each) count as one", ge=1)
-    newton_tol: float = key(1e-6, "coupling = implicit: Newton stops when max |δφ| of an iteration, or the "
-                            "error it leaves (estimated from the contraction), is below this", gt=0)
+    newton_tol: float = key(1e-6, "coupling = implicit: the iteration stops when max(|δφ|, |(1 − φ²)² δc|) of an "
+                            "update (c weighted by ζ(φ)/ζ(0)), or with Newton the error it leaves (estimated "
+                            "from the contraction), is below this; ∫ζ(φ)c is then restored exactly", gt=0)
     area: str = key("multiplier", "coupling = implicit: multiplier (a global tension solved in the step holds "
                     "S = S₀ to first order; the penalty M_s stays) or penalty (M_s alone)",
                     choices=("multiplier", "penalty"))

@@ -3,9 +3,12 @@ system per step (forms.coupled).
 
     (u, p, φ, ω, g, λ, c, ω_c, b̃)ⁿ⁺¹   backward Euler, Newton with the exact Jacobian
                                     (``ufl.derivative``), ≤ solver.newton_max iterations
-                                    until max(|δφ|, |δc|) ≤ solver.newton_tol, or the
+                                    until max(|δφ|, |(1 − φ²)² δc|) ≤ solver.newton_tol, or the
                                     error estimated from the contraction is
                                     (``newton_error``)
+
+Every mode ends by shifting c by the constant that restores ∫ζ(φ)c exactly
+(``_conserve``), so the conservation does not depend on the stop tolerance.
 
 The first step of a run may take 3 × newton_max iterations: it starts from the
 analytic profile, not from a solution of the scheme, and the area multiplier swings
@@ -50,9 +53,11 @@ Solver (``solver.coupled``):
   iteration diverges, or when Δt is more than
   ``ANDERSON_DT_FACTOR`` from the Δt of the kept Jacobian. The residual is the exact
   F, so the converged step is Newton's (same scheme, same energy law); it stops when
-  the chord update max(|δφ|, |δc|) ≤ ``ANDERSON_TOL`` × solver.newton_tol. Measured (2D, ε = 0.05,
-  h = ε/2, Δt = 0.008 from t = 0.2, one process): 2.9 s a step against 13.9 s for
-  "iterative" (docs/implicit.md, "Anderson").
+  the chord update max(|δφ|, |(1 − φ²)² δc|) ≤ ``ANDERSON_TOL`` × solver.newton_tol
+  (``_change_measure``). After a divergence it goes on by Newton (a Jacobian at every
+  iterate) for the rest of the step. Measured (2D, ε = 0.05, h = ε/2, Δt = 0.008 from
+  t = 0.2, one process): 2.9 s a step against 13.9 s for "iterative" (docs/implicit.md,
+  "Anderson").
 - "iterative" = Newton, GMRES preconditioned by a MUMPS LU of an earlier Jacobian,
   kept over iterations and steps and refactored when GMRES needs more than
   ``refactor_its`` (8) iterations;
@@ -84,6 +89,7 @@ from femvesicle.boundary import Box, ConstrainedSpace, _wall_dofs, periodic_mpc,
 from femvesicle.fluid import default_gamma
 from femvesicle.forms import coupled as forms
 from femvesicle.forms import energy as E
+from femvesicle.forms.composition import quadrature_degrees
 from femvesicle.forms.membrane import b_expression, quadrature_degree
 from femvesicle.membrane import is_periodic, phase_space
 from femvesicle.solvers import DIRECT, LinearSystem, Projector, Record, SolverError, lagged_lu
@@ -105,13 +111,12 @@ ANDERSON_REFRESH_MAX = 24
 ANDERSON_DIVERGED = 10.0
 #: ... or when Δt / Δt of the kept Jacobian leaves [1/F, F]
 ANDERSON_DT_FACTOR = 2.0
-#: the Anderson iteration stops when its update is below this × solver.newton_tol. Why:
-#: it converges linearly (0.2–0.5 an iteration), so the error its last update leaves is
-#: ~ρ|δ| where Newton's is ~|δ|²; and ∫ζ(φ)c, conserved by each Newton update to first
-#: order, is conserved by a chord update only up to (J − P)δ. At newton_tol itself the
-#: quiescent test (tests/test_coupled.py) lost 1.1·10⁻⁸ of ∫ζ(φ)c relative in six steps,
-#: Newton 1.7·10⁻¹⁰; one more order costs ~2 iterations (0.3 s of ~3 s a step).
-ANDERSON_TOL = 0.1
+#: the Anderson iteration stops when its update (``_change_measure``) is below this ×
+#: solver.newton_tol. It was 0.1 while ∫ζ(φ)c depended on it (a chord update conserves it
+#: only up to (J − P)δ: 1.1·10⁻⁸ relative lost in six quiescent steps at 1); ``_conserve``
+#: now restores ∫ζ(φ)c after the iteration, so the tolerance is newton_tol's own: 99
+#: iterations instead of 134 over 12 steps (2D, ε = 0.05, h = ε/2), φ within 8·10⁻⁷.
+ANDERSON_TOL = 1.0
 #: the first step of a run (from the initial state) may take this many times solver.newton_max
 INITIAL_LAYER_NEWTON = 3
 PREFIX = "coupled_"
@@ -236,6 +241,13 @@ class ImplicitCoupled:
             self._ell_0 = fem.form(forms.area_functional(dw, phi_w, i.eps_phi, mesh))
             self._ell_1 = fem.form(forms.area_functional(dx1, phi_w, i.eps_phi, mesh))
         self._S = fem.form(E.zeta(state.phi, i.eps_phi) * ufl.dx(domain=mesh))
+        # ∫ζ(φ)c at the iterate and at the State, and ∫ζ(φ) at the iterate, with the c row's
+        # quadrature (exact for P1/P2): the conservation correction of advance()
+        dx_t = ufl.dx(domain=mesh, metadata={"quadrature_degree": quadrature_degrees(state.degree)[0]})
+        c_w = ufl.split(self.w)[forms.FIELDS.index("c")]
+        self._zc_w = fem.form(E.zeta(phi_w, i.eps_phi) * c_w * dx_t)
+        self._zc_n = fem.form(E.zeta(state.phi, i.eps_phi) * state.c * dx_t)
+        self._z_w = fem.form(E.zeta(phi_w, i.eps_phi) * dx_t)
         self._p_integral = fem.form(self.p_hat * ufl.dx(domain=mesh))
         self._volume = mesh.comm.allreduce(fem.assemble_scalar(fem.form(1.0 * ufl.dx(domain=mesh))), op=MPI.SUM)
         n = W.dofmap.index_map.size_global
@@ -257,13 +269,14 @@ class ImplicitCoupled:
         s, sys, Re = self.state, self.system, self.cfg.physics.Re
         self.dt.value = dt
         self._b()
+        mass = self._sum(self._zc_n)
         tau_pen = E.area_tension(self.area(), s.S0, self.cfg.physics.M_s)
         sys.gather(self.w)  # the iterate starts at the State (u on the walls: the wall velocity)
         fem.set_bc(self.w.vector, [self._wall_bc])
         self.w.x.scatter_forward()
         start = self.w.x.array.copy()
         self._predict(start, dt)
-        maps = np.concatenate([sys._maps[forms.FIELDS.index(n)] for n in ("phi", "c")])
+        maps = self._change_measure()
         # the first step of a run starts from the analytic profile, not a solution of the
         # scheme: an initial layer, where τ_S swings far from 0 (docs/implicit.md)
         n_max = self.iteration_limit * (INITIAL_LAYER_NEWTON if s.step == 0 and self.newton_max > 1 else 1)
@@ -275,6 +288,7 @@ class ImplicitCoupled:
                 raise
         else:
             rec, k, tau_S = self._newton(tau_pen, maps, n_max, dt)
+        self._conserve(mass)
         self.newton_its, self.tau_S = k, tau_S
         self.steps_done, self.iterations_done = self.steps_done + 1, self.iterations_done + k
         if not s.comm.allreduce(bool(np.isfinite(self.w.x.array).all()), op=MPI.LAND):
@@ -286,6 +300,41 @@ class ImplicitCoupled:
         s.lam.x.array[:] = self.lam_hat.x.array / Re
         rec.seconds = time.perf_counter() - t0
         return rec
+
+    def _conserve(self, mass: float) -> None:
+        """Shift c of the converged iterate by the constant κ that restores ∫ζ(φ)c = ``mass``
+        (its value at the step's start) to round-off: κ = (mass − ∫ζ(φ)c)/∫ζ(φ).
+
+        Why: the c rows conserve ∫ζ(φ)c only at exact convergence (q_c = 1); a Newton
+        update keeps it to first order, a chord update only up to (J − P)δ, so the loss
+        would scale with the stop tolerance (1.1·10⁻⁸ relative in six quiescent steps
+        at the chord's update 10⁻⁶). κ is of the size the stop test leaves (|κ| ≲
+        solver.newton_tol) and a constant leaves ∇c, the transport and the mobility
+        term unchanged; ∫ζ(φ)c is then conserved whatever the tolerance."""
+        kappa = (mass - self._sum(self._zc_w)) / self._sum(self._z_w)
+        self.w.x.array[self.system._maps[forms.FIELDS.index("c")]] += kappa
+        log.debug("coupled: c shifted by %.3e to conserve the surface mass", kappa)
+
+    def _change_measure(self):
+        """The size of an update δw that the stop tests read: max(|δφ|, |(1 − φ²)² δc|)
+        over all dofs, φ the iterate's at the step's first iterate (a function of δw).
+
+        Why the weight: c matters where the membrane carries it; (1 − φ²)² is ζ(φ)/ζ(0)
+        on the equilibrium profile, the weight with which δc enters ∫ζ(φ)c, the
+        composition force ζc∇ω_c and κ_B(c)'s share of the bending energy. Off the
+        membrane (ζ → 0) the c rows are a δ-regularized Cahn–Hilliard that converges
+        slowly and acts on nothing: unweighted, max |δc| there was 3–10× its value in
+        the band and held the Anderson iteration ~5 iterations after φ and the band's c
+        had converged (2D, ε = 0.05, h = ε/2, docs/implicit.md)."""
+        maps = self.system._maps
+        m_phi, m_c = maps[forms.FIELDS.index("phi")], maps[forms.FIELDS.index("c")]
+        weight = (1.0 - self.w.x.array[m_phi] ** 2) ** 2
+        comm = self.state.comm
+
+        def change(f: np.ndarray) -> float:
+            local = max(float(np.abs(f[m_phi]).max(initial=0.0)), float(np.abs(weight * f[m_c]).max(initial=0.0)))
+            return comm.allreduce(local, op=MPI.MAX)
+        return change
 
     def _predict(self, start: np.ndarray, dt: float) -> None:
         """The first iterate wⁿ + Δt (wⁿ − wⁿ⁻¹)/(tⁿ − tⁿ⁻¹) from the latest earlier start
@@ -321,7 +370,7 @@ class ImplicitCoupled:
             rec = rec + self._newton_step()
             if self.multiplier:
                 tau_S += self._d_tau
-            change = s.comm.allreduce(float(np.abs(sys.w.x.array[maps]).max()), op=MPI.MAX)
+            change = maps(sys.w.x.array)
             self.w.x.array[:] += sys.w.x.array
             remaining = newton_error(change, previous)
             log.debug("coupled Newton %d: max |dphi|, |dc| %.3e (remaining error ~%.1e), tau_S %.6g",
@@ -348,6 +397,8 @@ class ImplicitCoupled:
         refresh = self._jac_dt is None or not 1.0 / ANDERSON_DT_FACTOR <= dt / self._jac_dt <= ANDERSON_DT_FACTOR
         X, G = [], []  # iterates (w, τ_S) and their updates, newest last
         best, best_x, since, column, changes = np.inf, None, 0, False, []
+        newton = False  # after a divergence: Newton (a Jacobian at every iterate) for the rest of the step
+        since_fresh = False  # the kept Jacobian was assembled in this step, at the first iterate since
         for k in range(n_max):
             if refresh:
                 if best_x is not None:  # restart from the best iterate
@@ -356,6 +407,7 @@ class ImplicitCoupled:
                 sys.assemble_matrix()  # a new matrix state: the next solve refactors (preonly)
                 self._jac_dt, self.refreshes = dt, self.refreshes + 1
                 X, G, best, best_x, since, column, refresh, changes = [], [], np.inf, None, 0, False, False, []
+                since_fresh = True
             self.tau.value = tau_pen + tau_S
             sys.assemble_rhs()
             d_tau = 0.0
@@ -368,19 +420,33 @@ class ImplicitCoupled:
             if self.multiplier:
                 d_tau = (s.S0 - self._sum(self._S_w) - self._sum(self._ell_0)) / self._sum(self._ell_1)
                 f += d_tau * self._x1.x.array
-            change = comm.allreduce(float(np.abs(f[maps]).max()), op=MPI.MAX)
+            change = maps(f)
             log.debug("coupled Anderson %d: max |dphi|, |dc| %.3e, tau_S %.6g", k + 1, change, tau_S + d_tau)
             if change <= ANDERSON_TOL * self.newton_tol:
                 self.w.x.array[:] += f
                 return rec, k + 1, tau_S + d_tau
             x = np.append(self.w.x.array, tau_S)
             g = np.append(f, d_tau)
+            if newton:  # the Newton update, and a Jacobian at the new iterate
+                self.w.x.array[:] += f
+                tau_S += d_tau
+                refresh = True
+                continue
             if change < best:
-                best, best_x = change, x.copy()
+                best, best_x, best_g = change, x.copy(), g.copy()
             since += 1
             changes.append(change)
             stalled = since >= ANDERSON_REFRESH and change > 0.5 * changes[-5]
-            if stalled or since >= ANDERSON_REFRESH_MAX or change > ANDERSON_DIVERGED * best:
+            if change > ANDERSON_DIVERGED * best:
+                # diverged: restarting from the best iterate with its own Jacobian would
+                # repeat the same iterates (measured: the first step of a quiescent run at
+                # Ca = 0.01, Δt = 0.05, three iterates over and over); go on by Newton. When
+                # the best is where the kept Jacobian was assembled, its update was a Newton
+                # step already: take it.
+                newton = True
+                if len(changes) > 1 and best == changes[0] and since_fresh:
+                    best_x = best_x + best_g
+            if stalled or since >= ANDERSON_REFRESH_MAX or newton:
                 refresh = True
                 continue
             X, G = (X + [x])[-(ANDERSON_DEPTH + 1):], (G + [g])[-(ANDERSON_DEPTH + 1):]

@@ -41,6 +41,13 @@ def surface_mass(st, cfg):
     return zeta(st.phi, cfg.interface.eps_phi) * st.c
 
 
+def mass_scale(st, cfg) -> float:
+    """∫ζ(φ)|c|: the scale of ∫ζ(φ)c (which is ~0 for a_ld = 0.5)."""
+    from femvesicle.forms.energy import zeta
+
+    return integral(st, zeta(st.phi, cfg.interface.eps_phi) * abs(st.c))
+
+
 def block(A, rows, cols):
     return A.createSubMatrix(rows, cols)
 
@@ -114,9 +121,9 @@ def test_quiescent_energy_never_increases(Ca, dt):
     F = np.array(F)
     assert np.diff(F).max() <= 1e-12 * abs(F[0]), np.diff(F)
     assert abs(integral(st, st.phi) - phi0) <= 1e-10 * abs(phi0)
-    # ∫ζ(φ)c is not linear in (φ, c): a Newton update keeps it to first order, and the
-    # quadratic remainder of the last one stays (3.6e-10 here, at newton_tol 1e-6)
-    assert abs(integral(st, surface_mass(st, cfg)) - m0) <= 1e-8 * abs(m0)
+    # ∫ζ(φ)c to round-off: the iteration keeps it only to its tolerance (a chord update to
+    # (J − P)δ: 1.1e-8 relative here without it), the shift of c after it restores it
+    assert abs(integral(st, surface_mass(st, cfg)) - m0) <= 1e-12 * mass_scale(st, cfg)
     assert abs(step.area() / S0 - 1) < 1e-5
     step.destroy()
 
@@ -208,7 +215,7 @@ def test_coupled_step_p2_and_3d(dim, degree):
         assert step.newton_its < step.iteration_limit
     assert abs(step.area() / st.S0 - 1) < 1e-8
     assert abs(integral(st, st.phi) - phi0) <= 1e-9 * abs(phi0)
-    assert abs(integral(st, surface_mass(st, cfg)) - m0) <= 1e-8 * abs(m0)  # to Newton's tolerance
+    assert abs(integral(st, surface_mass(st, cfg)) - m0) <= 1e-12 * mass_scale(st, cfg)  # round-off
     step.destroy()
 
 
