@@ -23,6 +23,21 @@ at Δt = 2·10⁻⁵ with φ's at 0.07, falling as Δt grew). As SUNDIALS IDA's
 ``suppressalg`` does for algebraic components, ‖e_u‖ is then computed and
 reported (``last_u_error``) but not tested. Above it, u is tested from the second
 solved velocity on.
+
+After a reset (``interface.reinit_every``, ``shift``). The reset moves φ between two
+steps; the history is shifted by the same amount, so the predictor does not read it as
+motion. But the reset profile is not a solution of the scheme, and the first step after
+it relaxes it. The estimate of that step measures the relaxation, whose size hardly
+depends on Δt. On the V2 d₂ = 0.7 case (ε = 0.1, reset every 0.05) the first estimate
+after a reset was 1.34–1.51 × tol, and 1.0–1.05 × tol again at 0.5–0.64 × the Δt. That
+made 4 rejections every 0.1 shear time: 1,404 rejected against 4,633 accepted to t = 40.
+So the first step after a reset is accepted without an estimate, at half the Δt the
+estimate had chosen (the relaxation then ends as accurately as the rejections made
+it), and the next step goes back to that Δt. The history is re-seeded (``_reseed``):
+the state the step reached, and that state moved back by Δt along the slope of the
+last step before the reset. The next step is tested as usual, and its predictor reads
+neither the reset nor the relaxation. Measured on that case to t = 3 (docs/implicit.md):
+198 attempts against 380, θ and E_bend as close to a tol/4 run as before.
 """
 from __future__ import annotations
 
@@ -41,6 +56,12 @@ log = logging.getLogger("femvesicle")
 
 #: Below this Re the velocity is algebraic and left out of the error test (module docstring).
 RE_ALGEBRAIC = 1e-2
+
+#: The untested step after a reset takes this fraction of the proposed Δt (module
+#: docstring). Why a half: at the full Δt (V2 d₂ = 0.7, ε = 0.1, to t = 3) E_bend(3) was
+#: 0.33 % above a run at tol/4, against 0.02 % with the rejections; at a half, 0.02 %,
+#: and the factor 2 keeps the anderson LU (solver.coupled, ANDERSON_DT_FACTOR).
+UNTESTED_DT = 0.5
 
 #: Fields of the State a step changes (restored on rejection).
 FIELDS = ("phi", "omega", "g", "c", "omega_c", "u", "p", "lam")
@@ -92,6 +113,7 @@ class StepControl:
         self._hist = []  # (φ, u, Δt) of the last two accepted steps, newest last
         self.accepted = self.rejected = 0
         self._warned = False
+        self._untested = False  # the next step follows a reset: accepted without an estimate, at UNTESTED_DT
 
     def rebuild(self, state) -> None:
         """After re-meshing: the history lives on the old mesh, so the estimate restarts."""
@@ -103,8 +125,12 @@ class StepControl:
 
     def shift(self, delta_phi) -> None:
         """φ was changed between steps by delta_phi (owned dofs; the tail reinitialization):
-        add it to the history too, so that the predictor sees the steps' own changes only."""
+        add it to the history too, so that the predictor sees the steps' own changes only,
+        and take the next step untested (module docstring, "After a reset")."""
         self._hist = [(phi + delta_phi, u, dt) for phi, u, dt in self._hist]
+        self._untested = len(self._hist) == 2
+        if self._untested:
+            self.dt *= UNTESTED_DT
 
     def _norm(self, a) -> float:
         return self.state.comm.allreduce(float(np.abs(a).max()) if a.size else 0.0, op=MPI.MAX)
@@ -129,6 +155,18 @@ class StepControl:
                 err = max(err, self.last_u_error)
         return err
 
+    def _reseed(self, dt: float) -> None:
+        """The history after the untested step that follows a reset: the state it reached
+        and, before it, that state moved back by Δt along the slope of the last step
+        before the reset, so the next estimate sees neither the reset nor the relaxation
+        it set off (module docstring)."""
+        (phi_a, u_a, _), (phi_b, u_b, dt_b) = self._hist
+        phi, u = self._owned()
+        r = dt / dt_b
+        back_u = None if u_a is None or u_b is None else u - r * (u_b - u_a)
+        self._hist = [(phi - r * (phi_b - phi_a), back_u, dt_b), (phi.copy(), u.copy(), dt)]
+        self._untested = False
+
     def _remember(self, dt: float, solved_u: bool) -> None:
         phi, u = self._owned()
         self._hist = (self._hist + [(phi.copy(), u.copy() if solved_u else None, dt)])[-2:]
@@ -141,6 +179,7 @@ class StepControl:
         measured on shear_2d at Ca = 0.01, it alone made the second step's estimate
         5.9 × tol at Δt = 1.5e-5."""
         self._hist = []
+        self._untested = False
 
     def attempt(self, stepper, dt: float):
         """Advance by dt; returns (Record, None) when accepted, (None, reason) when
@@ -155,7 +194,7 @@ class StepControl:
         except SolverError as e:
             rec, reason = None, f"solver failed ({e})"
         err = None
-        if reason is None:
+        if reason is None and not self._untested:
             err = self.error(dt)
             if err is not None and err > 1.0 and dt > self.dt_min * (1 + 1e-12):
                 reason = f"error estimate {err:.3g} × tol"
@@ -182,7 +221,11 @@ class StepControl:
             return None, reason
         self.accepted += 1
         grow = 1.5 if err is None else min(1.5, max(0.2, 0.8 / math.sqrt(max(err, 1e-12))))
-        self._remember(dt, solved_u=True)
+        if self._untested:  # after a reset: back to the Δt before it, the history re-seeded
+            grow = 1.0 / UNTESTED_DT
+            self._reseed(dt)
+        else:
+            self._remember(dt, solved_u=True)
         self.dt = min(self.dt_max, max(self.dt_min, dt * grow))
         if err is not None and err <= 1.0:
             self._warned = False
@@ -195,7 +238,7 @@ class StepControl:
         u. The entries' φ and u arrays are :meth:`history_functions`."""
         return {"auto": bool(self.auto), "dt": float(self.dt), "accepted": int(self.accepted),
                 "rejected": int(self.rejected), "last_u_error": float(self.last_u_error),
-                "warned": bool(getattr(self, "_warned", False)),
+                "warned": bool(getattr(self, "_warned", False)), "untested": bool(self._untested),
                 "hist": [{"dt": float(dt), "u": u is not None} for _, u, dt in self._hist]}
 
     def history_functions(self) -> dict:
@@ -226,6 +269,7 @@ class StepControl:
         self.accepted, self.rejected = int(d["accepted"]), int(d["rejected"])
         self.last_u_error = float(d.get("last_u_error", float("nan")))
         self._warned = bool(d.get("warned", False))
+        self._untested = bool(d.get("untested", False))
         functions = functions or {}
         hist = []
         for i, e in enumerate(d.get("hist", [])):

@@ -66,3 +66,53 @@ def test_run_loop_resets_on_multiples_of_reinit_every(shared_tmp):
         ["0.02", "0.04", "0.06"]
     vol = [r["volume"] for r in res.rows]
     assert max(abs(v - vol[0]) for v in vol) <= 1e-10 * vol[0]
+
+
+@pytest.mark.mpi
+def test_step_after_a_reset_is_untested_and_the_next_reads_the_old_slope():
+    """StepControl around a reset (``shift``): φ moves at a constant rate, so backward
+    Euler is exact and every estimate is 0. The reset adds δ between two steps and the
+    first step after it a relaxation jump ρ (what the scheme does with a reset profile),
+    |ρ| = 50 × tol. That step is accepted without an estimate at half the proposed Δt,
+    the next goes back to it, its estimate reads neither δ nor ρ, and the controller's
+    state (a checkpoint) carries the pending untested step. Shift alone, as before, estimates the relaxing step at 30 × tol
+    (Δt/(Δt + Δt_old) |ρ|) and rejects it."""
+    from femvesicle.solvers import Record
+    from femvesicle.timestep import StepControl
+
+    cfg, st, _ = setup(COARSE + ["time.dt='auto'", "physics.flow='shear'"])
+    ctrl = StepControl(st, cfg)
+    ctrl.start()
+    n = st.V.dofmap.index_map.size_local
+    X = st.V.tabulate_dof_coordinates()
+    rate = 1e-3 * (1.0 + X[:, 0])  # a smooth, steady motion of φ
+    rho = np.where(X[:, 1] > 0, 50 * cfg.time.tol, 0.0)
+    assert COMM.allreduce(int((rho[:n] > 0).sum())) > 0
+
+    class Steady:
+        relax = None
+
+        def advance(self, dt):
+            st.phi.x.array[:] += dt * rate + (self.relax if self.relax is not None else 0.0)
+            self.relax = None
+            return Record()
+
+    seen = []
+    estimate = ctrl.error
+    ctrl.error = lambda dt: seen.append(estimate(dt)) or seen[-1]
+    stepper, dt = Steady(), 0.01
+    for _ in range(3):
+        assert ctrl.attempt(stepper, dt)[1] is None
+        dt = ctrl.dt
+    assert seen[:2] == [None, None] and seen[2] < 1e-9
+    delta = np.where(np.abs(X[:, 0]) < 0.5, 0.05, 0.0)  # the reset
+    st.phi.x.array[:] += delta
+    ctrl.shift(delta[:n])
+    assert ctrl.state_dict()["untested"]
+    assert ctrl.dt == 0.5 * dt
+    stepper.relax = rho
+    assert ctrl.attempt(stepper, ctrl.dt)[1] is None  # untested: no estimate read
+    assert len(seen) == 3 and ctrl.dt == dt and ctrl.rejected == 0
+    assert not ctrl.state_dict()["untested"]
+    assert ctrl.attempt(stepper, dt)[1] is None
+    assert seen[3] < 1e-9, seen
