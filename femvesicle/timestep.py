@@ -194,8 +194,8 @@ class StepControl:
         except SolverError as e:
             rec, reason = None, f"solver failed ({e})"
         err = None
-        if reason is None and not self._untested:
-            err = self.error(dt)
+        if reason is None:
+            err = None if self._untested else self.error(dt)  # (the energy test stays)
             if err is not None and err > 1.0 and dt > self.dt_min * (1 + 1e-12):
                 reason = f"error estimate {err:.3g} × tol"
             elif err is not None and err > 1.0 and not self._warned:
@@ -222,6 +222,8 @@ class StepControl:
         self.accepted += 1
         grow = 1.5 if err is None else min(1.5, max(0.2, 0.8 / math.sqrt(max(err, 1e-12))))
         if self._untested:  # after a reset: back to the Δt before it, the history re-seeded
+            log.debug("t = %.6g: the step after the reset accepted without an estimate (dt = %.3g)",
+                      self.state.t, dt)
             grow = 1.0 / UNTESTED_DT
             self._reseed(dt)
         else:
