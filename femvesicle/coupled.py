@@ -55,7 +55,7 @@ Solver (``solver.coupled``):
   F, so the converged step is Newton's (same scheme, same energy law); it stops when
   the chord update max(|δφ|, |(1 − φ²)² δc|) ≤ ``ANDERSON_TOL`` × solver.newton_tol
   (``_change_measure``). After a divergence it goes on by Newton (a Jacobian at every
-  iterate) for the rest of the step. Measured (2D, ε = 0.05, h = ε/2, Δt = 0.008 from
+  iterate, at most solver.newton_max of them) for the rest of the step. Measured (2D, ε = 0.05, h = ε/2, Δt = 0.008 from
   t = 0.2, one process): 2.9 s a step against 13.9 s for "iterative" (docs/implicit.md,
   "Anderson").
 - "iterative" = Newton, GMRES preconditioned by a MUMPS LU of an earlier Jacobian,
@@ -373,7 +373,7 @@ class ImplicitCoupled:
             change = maps(sys.w.x.array)
             self.w.x.array[:] += sys.w.x.array
             remaining = newton_error(change, previous)
-            log.debug("coupled Newton %d: max |dphi|, |dc| %.3e (remaining error ~%.1e), tau_S %.6g",
+            log.debug("coupled Newton %d: max |dphi|, |(1 - phi^2)^2 dc| %.3e (remaining error ~%.1e), tau_S %.6g",
                       k + 1, change, remaining, tau_S)
             if min(change, remaining) <= self.newton_tol:
                 break
@@ -397,7 +397,7 @@ class ImplicitCoupled:
         refresh = self._jac_dt is None or not 1.0 / ANDERSON_DT_FACTOR <= dt / self._jac_dt <= ANDERSON_DT_FACTOR
         X, G = [], []  # iterates (w, τ_S) and their updates, newest last
         best, best_x, since, column, changes = np.inf, None, 0, False, []
-        newton = False  # after a divergence: Newton (a Jacobian at every iterate) for the rest of the step
+        newton, newton_its = False, 0  # after a divergence: Newton (a Jacobian at every iterate) for the rest of the step
         since_fresh = False  # the kept Jacobian was assembled in this step, at the first iterate since
         for k in range(n_max):
             if refresh:
@@ -421,13 +421,17 @@ class ImplicitCoupled:
                 d_tau = (s.S0 - self._sum(self._S_w) - self._sum(self._ell_0)) / self._sum(self._ell_1)
                 f += d_tau * self._x1.x.array
             change = maps(f)
-            log.debug("coupled Anderson %d: max |dphi|, |dc| %.3e, tau_S %.6g", k + 1, change, tau_S + d_tau)
+            log.debug("coupled %s %d: max |dphi|, |(1 - phi^2)^2 dc| %.3e, tau_S %.6g",
+                      "Newton (after a divergence)" if newton else "Anderson", k + 1, change, tau_S + d_tau)
             if change <= ANDERSON_TOL * self.newton_tol:
                 self.w.x.array[:] += f
                 return rec, k + 1, tau_S + d_tau
             x = np.append(self.w.x.array, tau_S)
             g = np.append(f, d_tau)
             if newton:  # the Newton update, and a Jacobian at the new iterate
+                newton_its += 1
+                if newton_its > self.newton_max:  # as many as solver.coupled = "direct" may take
+                    break
                 self.w.x.array[:] += f
                 tau_S += d_tau
                 refresh = True
@@ -465,7 +469,7 @@ class ImplicitCoupled:
                 for gj, a, b in zip(gamma, dX, dG):
                     x_new -= gj * (a + b)
             self.w.x.array[:], tau_S = x_new[:-1], x_new[-1]
-        raise SolverError(f"coupled step: the Anderson iteration did not converge in {n_max} iterations "
+        raise SolverError(f"coupled step: the Anderson iteration did not converge in {k + 1} iterations "
                           f"({self.refreshes} Jacobians so far; last change of phi or c {change:.3g} > "
                           f"solver.newton_tol = {self.newton_tol:g}) at t = {s.t:.6g}, dt = {dt:g}; reduce time.dt")
 

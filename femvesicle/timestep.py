@@ -32,8 +32,10 @@ depends on Δt. On the V2 d₂ = 0.7 case (ε = 0.1, reset every 0.05) the first
 after a reset was 1.34–1.51 × tol, and 1.0–1.05 × tol again at 0.5–0.64 × the Δt. That
 made 4 rejections every 0.1 shear time: 1,404 rejected against 4,633 accepted to t = 40.
 So the first step after a reset is accepted without an estimate, at half the Δt the
-estimate had chosen (the relaxation then ends as accurately as the rejections made
-it), and the next step goes back to that Δt. The history is re-seeded (``_reseed``):
+estimate had chosen (not below dt_min; the relaxation then ends as accurately as the
+rejections made it), and the next step goes back to that Δt. Never twice in a row:
+a reset right after the untested step is tested as before (with Δt/2 ≥ reinit_every
+every step would otherwise go untested). The history is re-seeded (``_reseed``):
 the state the step reached, and that state moved back by Δt along the slope of the
 last step before the reset. The next step is tested as usual, and its predictor reads
 neither the reset nor the relaxation. Measured on that case to t = 3 (docs/implicit.md):
@@ -114,6 +116,8 @@ class StepControl:
         self.accepted = self.rejected = 0
         self._warned = False
         self._untested = False  # the next step follows a reset: accepted without an estimate, at UNTESTED_DT
+        self._reseeded = False  # the last accepted step was that untested one
+        self._resume_dt = None  # the Δt proposed before the reset, taken back after the untested step
 
     def rebuild(self, state) -> None:
         """After re-meshing: the history lives on the old mesh, so the estimate restarts."""
@@ -128,9 +132,11 @@ class StepControl:
         add it to the history too, so that the predictor sees the steps' own changes only,
         and take the next step untested (module docstring, "After a reset")."""
         self._hist = [(phi + delta_phi, u, dt) for phi, u, dt in self._hist]
-        self._untested = len(self._hist) == 2
+        # not twice in a row: with Δt/2 ≥ reinit_every every step would be untested
+        self._untested = len(self._hist) == 2 and not self._reseeded
         if self._untested:
-            self.dt *= UNTESTED_DT
+            self._resume_dt = self.dt
+            self.dt = max(self.dt_min, self.dt * UNTESTED_DT)
 
     def _norm(self, a) -> float:
         return self.state.comm.allreduce(float(np.abs(a).max()) if a.size else 0.0, op=MPI.MAX)
@@ -165,7 +171,7 @@ class StepControl:
         r = dt / dt_b
         back_u = None if u_a is None or u_b is None else u - r * (u_b - u_a)
         self._hist = [(phi - r * (phi_b - phi_a), back_u, dt_b), (phi.copy(), u.copy(), dt)]
-        self._untested = False
+        self._untested, self._reseeded, self._resume_dt = False, True, None
 
     def _remember(self, dt: float, solved_u: bool) -> None:
         phi, u = self._owned()
@@ -179,7 +185,8 @@ class StepControl:
         measured on shear_2d at Ca = 0.01, it alone made the second step's estimate
         5.9 × tol at Δt = 1.5e-5."""
         self._hist = []
-        self._untested = False
+        self._untested = self._reseeded = False
+        self._resume_dt = None
 
     def attempt(self, stepper, dt: float):
         """Advance by dt; returns (Record, None) when accepted, (None, reason) when
@@ -217,18 +224,21 @@ class StepControl:
             new = max(new, self.dt_min)
             log.info("step rejected at t = %.6g, dt = %.3g: %s; retrying with dt = %.3g",
                      self.state.t, dt, reason, new)
+            self._resume_dt = None  # (an untested step that failed: grow from the Δt that worked)
             self.dt = new
             return None, reason
         self.accepted += 1
         grow = 1.5 if err is None else min(1.5, max(0.2, 0.8 / math.sqrt(max(err, 1e-12))))
-        if self._untested:  # after a reset: back to the Δt before it, the history re-seeded
+        new = dt * grow
+        if self._untested:  # after a reset: back to the Δt proposed before it, the history re-seeded
             log.debug("t = %.6g: the step after the reset accepted without an estimate (dt = %.3g)",
                       self.state.t, dt)
-            grow = 1.0 / UNTESTED_DT
+            new = self._resume_dt if self._resume_dt is not None else dt / UNTESTED_DT
             self._reseed(dt)
         else:
             self._remember(dt, solved_u=True)
-        self.dt = min(self.dt_max, max(self.dt_min, dt * grow))
+            self._reseeded = False
+        self.dt = min(self.dt_max, max(self.dt_min, new))
         if err is not None and err <= 1.0:
             self._warned = False
         return rec, None
@@ -241,6 +251,7 @@ class StepControl:
         return {"auto": bool(self.auto), "dt": float(self.dt), "accepted": int(self.accepted),
                 "rejected": int(self.rejected), "last_u_error": float(self.last_u_error),
                 "warned": bool(getattr(self, "_warned", False)), "untested": bool(self._untested),
+                "reseeded": bool(self._reseeded), "resume_dt": self._resume_dt,
                 "hist": [{"dt": float(dt), "u": u is not None} for _, u, dt in self._hist]}
 
     def history_functions(self) -> dict:
@@ -272,6 +283,8 @@ class StepControl:
         self.last_u_error = float(d.get("last_u_error", float("nan")))
         self._warned = bool(d.get("warned", False))
         self._untested = bool(d.get("untested", False))
+        self._reseeded = bool(d.get("reseeded", False))
+        self._resume_dt = d.get("resume_dt")
         functions = functions or {}
         hist = []
         for i, e in enumerate(d.get("hist", [])):

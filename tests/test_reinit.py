@@ -75,7 +75,8 @@ def test_step_after_a_reset_is_untested_and_the_next_reads_the_old_slope():
     first step after it a relaxation jump ρ (what the scheme does with a reset profile),
     |ρ| = 50 × tol. That step is accepted without an estimate at half the proposed Δt,
     the next goes back to it, its estimate reads neither δ nor ρ, and the controller's
-    state (a checkpoint) carries the pending untested step. Shift alone, as before, estimates the relaxing step at 30 × tol
+    state (a checkpoint) carries the pending untested step. Two untested steps never
+    follow each other (with Δt/2 ≥ reinit_every every step would be). Shift alone, as before, estimates the relaxing step at 30 × tol
     (Δt/(Δt + Δt_old) |ρ|) and rejects it."""
     from femvesicle.solvers import Record
     from femvesicle.timestep import StepControl
@@ -111,8 +112,12 @@ def test_step_after_a_reset_is_untested_and_the_next_reads_the_old_slope():
     assert ctrl.state_dict()["untested"]
     assert ctrl.dt == 0.5 * dt
     stepper.relax = rho
-    assert ctrl.attempt(stepper, ctrl.dt)[1] is None  # untested: no estimate read
+    # untested: no estimate read; taken shorter (as the run loop evens steps out to an
+    # output time), the next Δt is still the one proposed before the reset
+    assert ctrl.attempt(stepper, 0.3 * ctrl.dt)[1] is None
     assert len(seen) == 3 and ctrl.dt == dt and ctrl.rejected == 0
     assert not ctrl.state_dict()["untested"]
+    ctrl.shift(0.0 * delta[:n])  # a reset right after the untested step: not untested again
+    assert not ctrl.state_dict()["untested"] and ctrl.dt == dt
     assert ctrl.attempt(stepper, dt)[1] is None
-    assert seen[3] < 1e-9, seen
+    assert len(seen) == 4 and seen[3] < 1e-9, seen
