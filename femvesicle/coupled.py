@@ -276,18 +276,18 @@ class ImplicitCoupled:
         self.w.x.scatter_forward()
         start = self.w.x.array.copy()
         self._predict(start, dt)
-        maps = self._change_measure()
+        measure = self._change_measure()
         # the first step of a run starts from the analytic profile, not a solution of the
         # scheme: an initial layer, where τ_S swings far from 0 (docs/implicit.md)
         n_max = self.iteration_limit * (INITIAL_LAYER_NEWTON if s.step == 0 and self.newton_max > 1 else 1)
         if self.mode == "anderson":
             try:
-                rec, k, tau_S = self._anderson(tau_pen, maps, n_max, dt)
+                rec, k, tau_S = self._anderson(tau_pen, measure, n_max, dt)
             except SolverError:
                 self._jac_dt = None  # the retry refactors
                 raise
         else:
-            rec, k, tau_S = self._newton(tau_pen, maps, n_max, dt)
+            rec, k, tau_S = self._newton(tau_pen, measure, n_max, dt)
         self._conserve(mass)
         self.newton_its, self.tau_S = k, tau_S
         self.steps_done, self.iterations_done = self.steps_done + 1, self.iterations_done + k
@@ -359,7 +359,7 @@ class ImplicitCoupled:
         t = self.state.t
         self._starts = [(tp, w) for tp, w in self._starts if tp < t][-1:] + [(t, start)]
 
-    def _newton(self, tau_pen: float, maps, n_max: int, dt: float):
+    def _newton(self, tau_pen: float, measure, n_max: int, dt: float):
         """Newton from the iterate in ``w``; returns (Record, iterations, τ_S)."""
         s, sys = self.state, self.system
         tau_S = self.tau_S
@@ -370,7 +370,7 @@ class ImplicitCoupled:
             rec = rec + self._newton_step()
             if self.multiplier:
                 tau_S += self._d_tau
-            change = maps(sys.w.x.array)
+            change = measure(sys.w.x.array)
             self.w.x.array[:] += sys.w.x.array
             remaining = newton_error(change, previous)
             log.debug("coupled Newton %d: max |dphi|, |(1 - phi^2)^2 dc| %.3e (remaining error ~%.1e), tau_S %.6g",
@@ -385,7 +385,7 @@ class ImplicitCoupled:
                                   f"at t = {s.t:.6g}, dt = {dt:g}; reduce time.dt")
         return rec, k + 1, tau_S
 
-    def _anderson(self, tau_pen: float, maps, n_max: int, dt: float):
+    def _anderson(self, tau_pen: float, measure, n_max: int, dt: float):
         """The chord iteration on the kept LU with Anderson mixing (module docstring), from
         the iterate in ``w``; returns (Record, iterations, τ_S). The mixed quantity is
         (w, τ_S), the residual its chord update (δw, δτ), in the Euclidean norm of the
@@ -420,7 +420,7 @@ class ImplicitCoupled:
             if self.multiplier:
                 d_tau = (s.S0 - self._sum(self._S_w) - self._sum(self._ell_0)) / self._sum(self._ell_1)
                 f += d_tau * self._x1.x.array
-            change = maps(f)
+            change = measure(f)
             log.debug("coupled %s %d: max |dphi|, |(1 - phi^2)^2 dc| %.3e, tau_S %.6g",
                       "Newton (after a divergence)" if newton else "Anderson", k + 1, change, tau_S + d_tau)
             if change <= ANDERSON_TOL * self.newton_tol:
@@ -448,7 +448,7 @@ class ImplicitCoupled:
                 # the best is where the kept Jacobian was assembled, its update was a Newton
                 # step already: take it.
                 newton = True
-                if len(changes) > 1 and best == changes[0] and since_fresh:
+                if best == changes[0] and since_fresh:
                     best_x = best_x + best_g
             if stalled or since >= ANDERSON_REFRESH_MAX or newton:
                 refresh = True
