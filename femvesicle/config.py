@@ -167,9 +167,11 @@ class OutputConfig:
 class SolverConfig:
     """Linear solvers and variants of the split steps. PETSc options with the step's prefix (`-membrane_ksp_type
     gmres`, `-composition_pc_type ...`) override the defaults, on the command line or in `PETSC_OPTIONS`."""
-    membrane: str = key("direct", "membrane step (φ, ω, g): direct (MUMPS LU every step) or iterative (GMRES "
-                        "preconditioned by a kept MUMPS LU, refactored when GMRES needs many iterations)",
-                        choices=("direct", "iterative"))
+    membrane: str = key("direct", "membrane step (φ, ω, g) of the split scheme: direct (MUMPS LU every step), "
+                        "iterative (GMRES preconditioned by a kept MUMPS LU, refactored when GMRES needs many "
+                        "iterations) or block (FGMRES with the O(N) block preconditioner femvesicle.precond."
+                        "MembranePC; experimental: converges at Ca = 36, not at Ca = 0.01 on fine meshes, "
+                        "docs/implicit.md)", choices=("direct", "iterative", "block"))
     composition: str = key("direct", "composition step (c, ω_c) of the split scheme and of fixed-membrane runs: "
                            "direct (MUMPS LU every step) or iterative (GMRES preconditioned by the MUMPS LU of an "
                            "earlier step); the implicit coupling has c, ω_c in its own system",

@@ -27,7 +27,7 @@ import dolfinx.fem.petsc  # noqa: F401  (fem.petsc)
 from femvesicle.boundary import Box, ConstrainedSpace, periodic_mpc
 from femvesicle.forms import energy as E
 from femvesicle.forms.membrane import b_expression, membrane_form, mixed_element, quadrature_degree
-from femvesicle.solvers import DIRECT, LinearSystem, Projector, Record, lagged_lu
+from femvesicle.solvers import DIRECT, LinearSystem, Projector, Record, field_index_sets, lagged_lu
 
 log = logging.getLogger("femvesicle")
 
@@ -36,6 +36,10 @@ log = logging.getLogger("femvesicle")
 #: and bⁿ, i.e. slowly, so one factorization serves many steps; it is redone
 #: when GMRES needs more than ``refactor_its`` iterations (or fails).
 ITERATIVE = lagged_lu(rtol=1e-10, atol=1e-14)
+#: cfg.solver.membrane = "block": FGMRES with femvesicle.precond.MembranePC. rtol 1e-12: the
+#: residual is dominated by the g rows (|g| ~ 10³), and at 1e-10 φ met the direct solve only to
+#: ~10⁻⁷ (benchmarks/membrane_pc.py); at 1e-12, to 10⁻⁹ (tests/test_precond.py).
+BLOCK = {"ksp_type": "fgmres", "ksp_gmres_restart": 100, "ksp_max_it": 300, "ksp_rtol": 1e-12, "ksp_atol": 1e-14}
 
 #: Largest Δt measured energy-stable for the defaults (Ca 36, Cs 27, M_s 2000,
 #: Pe 1000, ε 0.05) from the equilibrium profile, per dimension; above it the
@@ -152,7 +156,9 @@ class MembraneStep:
 
     Solver (cfg.solver.membrane): "direct" = MUMPS LU every step; "iterative" =
     GMRES preconditioned by a kept MUMPS LU, refactored when GMRES needs more than
-    ``refactor_its`` iterations (ITERATIVE). Options ``-membrane_...`` override either.
+    ``refactor_its`` iterations (ITERATIVE); "block" = FGMRES with the block
+    preconditioner femvesicle.precond.MembranePC (BLOCK; inner solvers ``-membrane_block_H_...``,
+    ``-membrane_block_mass_...``). Options ``-membrane_...`` override the KSP of each.
 
     Boundary (cfg.physics.boundary): "walls_periodic" makes φ, ω, g periodic
     across the non-wall faces with dolfinx_mpc (``space``: the MPC on each
@@ -184,12 +190,31 @@ class MembraneStep:
         self._S = fem.form(E.zeta(state.phi, eps) * ufl.dx(domain=mesh))
         a, L = membrane_form(self.W, state.phi, state.c, state.u, self._b.out, self.tau, self.dt, p, eps,
                              qdeg=quadrature_degree(state.degree), inflow=not is_periodic(cfg))
-        iterative = cfg.solver.membrane == "iterative"
+        mode = cfg.solver.membrane
+        iterative = mode == "iterative"
         self.system = LinearSystem(
-            fem.form(a), fem.form(L), self.space, self.prefix, ITERATIVE if iterative else DIRECT,
-            fields=(state.phi, state.omega, state.g), guess="fields" if iterative else None,
+            fem.form(a), fem.form(L), self.space, self.prefix,
+            {"iterative": ITERATIVE, "block": BLOCK}.get(mode, DIRECT),
+            fields=(state.phi, state.omega, state.g), guess="fields" if mode != "direct" else None,
             lag={"max_age": 10**9, "max_its": refactor_its} if iterative else None)
+        self.pc = None
+        if mode == "block":
+            from femvesicle.precond import MembranePC, attach, symbol_coefficients
+
+            z = E.zeta(state.phi, eps)
+            self._zb, self._z = fem.form(z * (self._b.out + self.tau) * ufl.dx), fem.form(z * ufl.dx)
+            self.pc = MembranePC(self.space, field_index_sets(self.W), state.phi, ufl.TrialFunctions(self.W)[0],
+                                 ufl.TestFunctions(self.W)[0],
+                                 lambda: symbol_coefficients(float(self.dt.value), p, eps, self._mean_tension()),
+                                 self.prefix + "block_", qdeg=quadrature_degree(state.degree))
+            attach(self.system.ksp, self.pc)
         self.check_dt(cfg.time.first_dt)
+
+    def _mean_tension(self) -> float:
+        """b̄ = ∫ζ(φⁿ)(b̃ⁿ + τⁿ)/∫ζ(φⁿ), the tension of the block preconditioner's symbol."""
+        comm = self.state.comm
+        return (comm.allreduce(fem.assemble_scalar(self._zb), op=MPI.SUM)
+                / comm.allreduce(fem.assemble_scalar(self._z), op=MPI.SUM))
 
     def area(self) -> float:
         """S(φ) = ∫ζ_φ of the State's φ."""
@@ -221,7 +246,7 @@ class MembraneStep:
         return rec
 
     def destroy(self) -> None:
-        self.system.destroy()
+        self.system.destroy()  # the block PC's context is freed with its KSP
         self._b.destroy()
 
 

@@ -1,0 +1,140 @@
+"""The membrane block preconditioner (femvesicle.precond.MembranePC) on Step 1's system:
+FGMRES iterations, seconds and Poisson units against MUMPS, over meshes, Δt and Ca.
+
+    .venv/bin/python benchmarks/membrane_pc.py [--dim 2|3] [--h H ...] [--eps EPS ...]
+        [--dt DT ...] [--Ca CA ...] [--degree 1|2] [--rtol R]
+
+For every combination: the membrane system (φ, ω, g) of the first step from the
+analytic profile (forms/membrane.py, the default ellipse in 2D; in 3D the small box
+[1.2, 1, 1] with the ellipsoid (0.6, 0.45, 0.45), h_bulk = max(0.4, 2h), band 0.25),
+solved by MUMPS and by FGMRES(100) to rtol (default 10⁻¹⁰) with MembranePC. Printed:
+dofs, iterations, V-cycles, seconds of each, the "unit" of issue 12 (one P1 Poisson
+solve, CG + BoomerAMG, rtol 10⁻⁸, on the same mesh in the same process), and
+max |φ_iterative − φ_direct| / max |φ_direct|. A failed FGMRES prints its reason.
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import time
+
+import ufl
+from dolfinx import fem
+from mpi4py import MPI
+from petsc4py import PETSc
+
+from coupled_step import peak_rss_gb, poisson_unit
+from membrane_step import initial_state
+from femvesicle import config, precond
+from femvesicle.forms import energy as E
+from femvesicle.io import quiet_jit_logging
+from femvesicle.membrane import MembraneStep
+from femvesicle.solvers import field_index_sets
+
+
+def config_for(dim: int, h: float, eps: float, dt: float, Ca: float, degree: int):
+    if dim == 2:
+        mesh = {"dim": 2, "h_membrane": h, "degree": degree}
+        extra = {}
+    else:
+        mesh = {"dim": 3, "h_membrane": h, "h_bulk": max(0.4, 2 * h), "half_lengths": [1.2, 1.0, 1.0],
+                "band_width": 0.25, "degree": degree}
+        extra = {"vesicle": {"axes": [0.6, 0.45, 0.45]}}
+    return config.from_dict({"mesh": mesh, "interface": {"eps_phi": eps, "eps_c": eps},
+                             "physics": {"Ca": Ca}, "time": {"dt": dt}, **extra})
+
+
+def mean_tension(step, st, eps) -> float:
+    """b̄ = ∫ζ(φ)(b̃ + τ)/∫ζ(φ): the tension of the symbol coefficient p."""
+    z = E.zeta(st.phi, eps)
+    comm = st.comm
+    num = comm.allreduce(fem.assemble_scalar(fem.form(z * (step._b.out + step.tau) * ufl.dx)), op=MPI.SUM)
+    den = comm.allreduce(fem.assemble_scalar(fem.form(z * ufl.dx)), op=MPI.SUM)
+    return num / den
+
+
+def run_case(cfg, dt: float, rtol: float, unit_cache: dict):
+    comm = MPI.COMM_WORLD
+    st = initial_state(cfg)
+    step = MembraneStep(st, cfg)
+    s = step.system
+    step.dt.value = dt
+    step.tau.value = E.area_tension(step.area(), st.S0, cfg.physics.M_s)
+    step._b()
+    s.assemble_matrix()
+    s.assemble_rhs()
+    comm.barrier()
+    t0 = time.perf_counter()
+    s.solve("membrane step (direct)")
+    t_direct = time.perf_counter() - t0
+    x_direct = s.x.copy()
+    eps = cfg.interface.eps_phi
+    p, q = precond.symbol_coefficients(dt, cfg.physics, eps, mean_tension(step, st, eps))
+    W = step.W
+    fields = field_index_sets(W)
+    ctx = precond.MembranePC(step.space, fields, st.phi, ufl.TrialFunctions(W)[0], ufl.TestFunctions(W)[0],
+                             lambda: (p, q), "mpc_")
+    ksp = PETSc.KSP().create(comm)
+    ksp.setOperators(s.A)
+    ksp.setType("fgmres")
+    ksp.setGMRESRestart(100)
+    ksp.setTolerances(rtol=rtol, atol=1e-14, max_it=300)
+    precond.attach(ksp, ctx)
+    x = s.A.createVecRight()
+    comm.barrier()
+    t0 = time.perf_counter()
+    ksp.solve(s.b, x)
+    t_iter = time.perf_counter() - t0
+    reason = ksp.getConvergedReason()
+    phi_i, phi_d = x.getSubVector(fields[0]), x_direct.getSubVector(fields[0])
+    diff = phi_i.copy()
+    diff.axpy(-1.0, phi_d)
+    rel = diff.norm(PETSc.NormType.INFINITY) / phi_d.norm(PETSc.NormType.INFINITY)
+    x.restoreSubVector(fields[0], phi_i)
+    x_direct.restoreSubVector(fields[0], phi_d)
+    key = (cfg.mesh.dim, cfg.mesh.h_membrane)
+    if key not in unit_cache:
+        unit_cache[key] = poisson_unit(st.mesh)
+    unit = unit_cache[key]
+    out = dict(dofs=s.A.getSize()[0], its=ksp.getIterationNumber(), reason=reason, vcycles=ctx.vcycles,
+               t_iter=t_iter, t_direct=t_direct, unit=unit, rel=rel, s=ctx.s)
+    for obj in (ksp, x, x_direct, diff):
+        obj.destroy()
+    ctx.destroy()
+    step.destroy()
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--dim", type=int, default=2)
+    ap.add_argument("--h", type=float, nargs="+", default=None)
+    ap.add_argument("--eps", type=float, nargs="+", default=[0.05])
+    ap.add_argument("--dt", type=float, nargs="+", default=[1e-3, 1e-2])
+    ap.add_argument("--Ca", type=float, nargs="+", default=[36.0, 0.01])
+    ap.add_argument("--degree", type=int, default=1)
+    ap.add_argument("--rtol", type=float, default=1e-10)
+    a = ap.parse_args()
+    quiet_jit_logging()
+    hs = a.h or ([0.05, 0.025] if a.dim == 2 else [0.1, 0.07])
+    comm = MPI.COMM_WORLD
+    units: dict = {}
+    if comm.rank == 0:
+        print(f"{a.dim}D, P{a.degree}, FGMRES rtol {a.rtol:g}, {comm.size} rank(s)")
+        print(f"{'h':>6} {'eps':>5} {'dt':>7} {'Ca':>6} {'dofs':>8} {'its':>5} {'V-cyc':>6} {'iter s':>7} "
+              f"{'units':>6} {'direct s':>8} {'units':>6} {'phi rel diff':>12}  s1, s2, s3")
+    for h, eps, dt, Ca in itertools.product(hs, a.eps, a.dt, a.Ca):
+        r = run_case(config_for(a.dim, h, eps, dt, Ca, a.degree), dt, a.rtol, units)
+        if comm.rank == 0:
+            its = f"{r['its']}" if r["reason"] > 0 else f"fail({r['reason']})"
+            print(f"{h:6.3g} {eps:5.3g} {dt:7.1e} {Ca:6.3g} {r['dofs']:8d} {its:>5} {r['vcycles']:6d} "
+                  f"{r['t_iter']:7.2f} {r['t_iter'] / r['unit']:6.1f} {r['t_direct']:8.2f} "
+                  f"{r['t_direct'] / r['unit']:6.1f} {r['rel']:12.2e}  "
+                  + ", ".join(f"{v:.3g}" for v in r["s"]), flush=True)
+    peak = peak_rss_gb(comm)
+    if comm.rank == 0:
+        print(f"peak RSS {peak:.2f} GB")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,245 @@
+"""Block preconditioners built from a system's field index sets (issue 12, docs/implicit.md,
+"The membrane block").
+
+:class:`MembranePC` — the membrane system (φ, ω, g), sixth order. With the blocks of
+the matrix J (rows φ, ω, g; J₀₁ = J₁₂ = 0 as in Step 1 and the coupled step),
+
+    J₀₀ φ           + J₀₂ g = r₀        (M φ + Δt/Pe K_m g: the Cahn–Hilliard row)
+    J₁₀ φ + J₁₁ ω           = r₁        (M ω − η(M_f''/ε + εK) φ)
+    J₂₀ φ + J₂₁ ω + J₂₂ g   = r₂        (M g − (b M + η/Ca (K_κ + M_κf''/ε²)) ω)
+
+ω and g are eliminated exactly up to the mass solves J₁₁⁻¹, J₂₂⁻¹ (CG + Jacobi),
+leaving the Schur complement on φ,
+
+    S = J₀₀ − J₀₂ J₂₂⁻¹ (J₂₀ − J₂₁ J₁₁⁻¹ J₁₀),
+
+a mass matrix plus a sixth-order operator on the membrane. Its symbol, with the
+lower-order f'' terms dropped, is 1 + m(φ)(p x² + q x³) (x ~ |k|², m = (1 − φ²)² the
+degenerate mobility, p = Δt η ε b̄/Pe from the tension, q = Δt η² ε κ̄/(Ca Pe) from
+the bending). It is approximated by a product of three SPD mass-plus-stiffness
+factors (after Praetorius & Voigt, SISC 37 (2015), for phase-field-crystal systems),
+
+    Ŝ = H₁ M⁻¹ H₂ M⁻¹ H₃,   H₁ = M + s₁ K_m,   H₂,₃ = M + s₂,₃ K_w,   w = m^{1/4},
+
+with s₁s₂s₃ = q and s₁s₂ + s₁s₃ + s₂s₃ ≥ p (``factor_coefficients``). Ŝ⁻¹ = H₃⁻¹ M H₂⁻¹ M
+H₁⁻¹ is three BoomerAMG V-cycles and two mass products.
+
+Why the weights. The mobility sits on the left of S (J₀₂ = Δt/Pe K_m); with it in
+H₁ no eigenvalue of Ŝ⁻¹S has a negative real part. The symmetric choice m^{1/3} in all
+three factors (the one that matches the symbol's x³ coefficient pointwise) put 10 % of
+them there at Ca = 0.01 (2D, h = ε = 0.1; the mobility weight does not commute with the
+Laplacians on the scale ε where it varies). Plain K in H₂, H₃ overestimates S off the
+membrane, where S ≈ M: 63 % of the eigenvalues below 0.1. m^{1/4} is the compromise
+measured best (docs/implicit.md).
+
+Use it with a flexible Krylov method (FGMRES): the mass solves are inexact CG.
+Not selected by any solver option yet: at Ca = 0.01 it does not reach 10⁻¹⁰ in 300
+iterations on the finer meshes (docs/implicit.md).
+"""
+from __future__ import annotations
+
+import math
+
+import ufl
+from dolfinx import fem
+from petsc4py import PETSc
+
+from femvesicle.forms import energy as E
+
+
+def factor_coefficients(p: float, q: float) -> tuple[float, float, float]:
+    """(s₁, s₂, s₃) with s₁s₂s₃ = q and the x² coefficient s₁s₂ + s₁s₃ + s₂s₃ ≥ p of
+    ∏(1 + s_i x) ≥ 1 + p x² + q x³ (p, q ≥ 0): s₁ = s₂ = s, s₃ = q/s², s the largest
+    root of s³ − p s + 2q = 0 when p > 3q^{2/3} (then s² + 2sq/s² = p), else all q^{1/3}."""
+    p, q = max(p, 0.0), max(q, 0.0)
+    r = q ** (1.0 / 3.0)
+    if p <= 3.0 * r * r or q == 0.0:
+        if q == 0.0:
+            s = math.sqrt(p)
+            return s, s, 0.0
+        return r, r, r
+    # s³ − p s + 2q has a root above √(p/3) (its minimum, negative when p > 3q^{2/3}); bisect
+    lo, hi = math.sqrt(p / 3.0), math.sqrt(p)
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if mid**3 - p * mid + 2 * q > 0:
+            hi = mid
+        else:
+            lo = mid
+    s = hi
+    return s, s, q / (s * s)
+
+
+def _inner_ksp(comm, prefix: str, A: PETSc.Mat, opts: dict) -> PETSc.KSP:
+    o = PETSc.Options()
+    for k, v in opts.items():
+        if not o.hasName(prefix + k):
+            o.setValue(prefix + k, v)
+    ksp = PETSc.KSP().create(comm)
+    ksp.setOptionsPrefix(prefix)
+    ksp.setOperators(A)
+    ksp.setFromOptions()
+    return ksp
+
+
+#: the exponent of m in the weight of H₂, H₃ (module docstring)
+WEIGHT_EXPONENT = 0.25
+#: one BoomerAMG V-cycle on a mass-plus-stiffness factor H_i
+AMG = {"ksp_type": "preonly", "pc_type": "hypre", "pc_hypre_type": "boomeramg",
+       "pc_hypre_boomeramg_strong_threshold": 0.5}
+#: the mass solves J₁₁⁻¹, J₂₂⁻¹ (the P1/P2 mass matrix is spectrally close to its diagonal)
+MASS = {"ksp_type": "cg", "pc_type": "jacobi", "ksp_rtol": 1e-6, "ksp_max_it": 50}
+
+
+class MembranePC:
+    """petsc4py python PC for the (φ, ω, g) rows of a system (module docstring).
+
+    Args:
+        space: the ConstrainedSpace the system is assembled on (its matrices' layout).
+        fields: the IS of the φ, ω, g dofs (solvers.field_index_sets order), owned, global.
+        phi: the φ of the mobility in K_m, K_w (φⁿ in Step 1).
+        trial, test: the φ components of a trial and a test function of the system's space.
+        coefficients: a callable returning (p, q) of the symbol (``symbol_coefficients``)
+            at the time of the set-up (Δt changes).
+        prefix: options prefix of the inner solvers: ``<prefix>H_`` (AMG), ``<prefix>mass_`` (CG).
+        qdeg: quadrature degree of the M, K_m and K_w forms.
+    """
+
+    def __init__(self, space, fields, phi, trial, test, coefficients, prefix: str, qdeg: int | None = None):
+        self.space, self.fields, self.coefficients, self.prefix = space, list(fields), coefficients, prefix
+        dx = ufl.dx(domain=space.V.mesh, metadata={} if qdeg is None else {"quadrature_degree": qdeg})
+        m = abs(E.mobility(phi))
+        w1, w2 = m, m**WEIGHT_EXPONENT
+        self._a_M = fem.form(trial * test * dx)
+        self._a_K = fem.form(w1 * ufl.inner(ufl.grad(trial), ufl.grad(test)) * dx)
+        self._a_K2 = fem.form(w2 * ufl.inner(ufl.grad(trial), ufl.grad(test)) * dx)
+        self._big_M = self._big_K = self._big_K2 = None  # the forms on the whole space
+        self.blocks = {}
+        self.H, self.ksp_H, self.ksp_M = [], [], []
+        self.s = (0.0, 0.0, 0.0)
+        self.applications = 0
+        self.vcycles = 0
+
+    # ------------------------------------------------------------ set-up
+    def setUp(self, pc):
+        A, P = pc.getOperators()
+        comm = P.getComm()
+        IS0, IS1, IS2 = self.fields
+        for name, (I, J) in {"00": (IS0, IS0), "02": (IS0, IS2), "10": (IS1, IS0), "11": (IS1, IS1),
+                             "20": (IS2, IS0), "21": (IS2, IS1), "22": (IS2, IS2)}.items():
+            old = self.blocks.get(name)
+            self.blocks[name] = P.createSubMatrix(I, J, submat=old)
+        # M, K_m, K_w: forms on the φ component assembled on the whole space (the other blocks
+        # empty), their φ block taken: the layout of J's blocks, MPC or not
+        self._big_M = self.space.matrix(self._a_M, A=self._big_M)
+        self._big_K = self.space.matrix(self._a_K, A=self._big_K)
+        self._big_K2 = self.space.matrix(self._a_K2, A=self._big_K2)
+        M = self._big_M.createSubMatrix(IS0, IS0, submat=self.blocks.get("M"))
+        K = self._big_K.createSubMatrix(IS0, IS0, submat=self.blocks.get("K"))
+        K2 = self._big_K2.createSubMatrix(IS0, IS0, submat=self.blocks.get("K2"))
+        self.blocks["M"], self.blocks["K"], self.blocks["K2"] = M, K, K2
+        p, q = self.coefficients()
+        self.s = factor_coefficients(p, q)
+        for H in self.H:
+            H.destroy()
+        self.H = []
+        for i, s in enumerate(self.s):
+            H = M.duplicate(copy=True)
+            H.axpy(s, K if i == 0 else K2, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+            self.H.append(H)
+        for k in self.ksp_H:
+            k.destroy()
+        self.ksp_H = [_inner_ksp(comm, f"{self.prefix}H_", H, AMG) for H in self.H]
+        if not self.ksp_M:
+            self.ksp_M = [_inner_ksp(comm, f"{self.prefix}mass_", self.blocks[b], MASS) for b in ("11", "22")]
+        else:
+            for k, b in zip(self.ksp_M, ("11", "22")):
+                k.setOperators(self.blocks[b])
+        for k in self.ksp_H + self.ksp_M:
+            k.setUp()
+        self._v = [self.blocks["00"].createVecLeft() for _ in range(6)]
+        self._w = [self.blocks["11"].createVecLeft() for _ in range(4)]
+
+    # ------------------------------------------------------------ apply
+    def apply(self, pc, x, y):
+        B = self.blocks
+        IS0, IS1, IS2 = self.fields
+        r0, r1, r2 = (x.getSubVector(I) for I in self.fields)
+        t1, t2, tmp, tmp2 = self._w
+        self._mass(0, r1, t1)  # t₁ = J₁₁⁻¹ r₁
+        # ĝ = J₂₂⁻¹(r₂ − J₂₁ t₁): g without φ
+        B["21"].mult(t1, tmp)
+        tmp.aypx(-1.0, r2)
+        self._mass(1, tmp, t2)
+        # r̂ = r₀ − J₀₂ ĝ, φ = Ŝ⁻¹ r̂
+        rhat, phi, a, b, c, d = self._v
+        B["02"].mult(t2, rhat)
+        rhat.aypx(-1.0, r0)
+        self._schur_inverse(rhat, phi)
+        # ω = J₁₁⁻¹(r₁ − J₁₀ φ), g = J₂₂⁻¹(r₂ − J₂₁ ω − J₂₀ φ)
+        y0, y1, y2 = (y.getSubVector(I) for I in self.fields)
+        phi.copy(y0)
+        B["10"].mult(phi, tmp)
+        tmp.aypx(-1.0, r1)
+        self._mass(0, tmp, y1)
+        B["21"].mult(y1, tmp)
+        B["20"].multAdd(phi, tmp, tmp2)
+        tmp2.aypx(-1.0, r2)
+        self._mass(1, tmp2, y2)
+        for I, v in zip(self.fields, (r0, r1, r2)):
+            x.restoreSubVector(I, v)
+        for I, v in zip(self.fields, (y0, y1, y2)):
+            y.restoreSubVector(I, v)
+        self.applications += 1
+
+    def _mass(self, k: int, b, x):
+        ksp = self.ksp_M[k]
+        ksp.solve(b, x)
+        if ksp.getConvergedReason() <= 0:
+            from femvesicle.solvers import SolverError
+            raise SolverError(f"MembranePC: the mass solve '{ksp.getOptionsPrefix()}' did not converge "
+                              f"(reason {ksp.getConvergedReason()})")
+
+    def _schur_inverse(self, r, z):
+        """z = Ŝ⁻¹ r = H₃⁻¹ M H₂⁻¹ M H₁⁻¹ r (factors with s = 0 are M: skipped with their M)."""
+        M = self.blocks["M"]
+        a, b = self._v[2], self._v[3]
+        r.copy(a)
+        order = [i for i, s in enumerate(self.s) if s > 0]
+        for j, i in enumerate(order):
+            self.ksp_H[i].solve(a, b)
+            self.vcycles += 1
+            if j < len(order) - 1:
+                M.mult(b, a)
+            else:
+                b.copy(z)
+        if not order:  # Ŝ = M
+            self._mass(0, r, z)
+
+    def destroy(self, pc=None):
+        """Free the blocks, factors and inner KSPs (PETSc calls it when the PC is destroyed;
+        a second call does nothing)."""
+        objs = list(self.blocks.values()) + self.H + self.ksp_H + self.ksp_M + \
+            [m for m in (self._big_M, self._big_K, self._big_K2) if m is not None]
+        for obj in objs:
+            obj.destroy()
+        self.blocks, self.H, self.ksp_H, self.ksp_M = {}, [], [], []
+        self._big_M = self._big_K = self._big_K2 = None
+
+
+def symbol_coefficients(dt: float, phys, eps: float, b_bar: float, kappa_bar: float = 1.0,
+                        eta: float = E.ETA) -> tuple[float, float]:
+    """(p, q) of the membrane Schur complement's symbol 1 + m(p x² + q x³) (module docstring):
+    p = Δt η ε b̄/Pe (tension b̄ ≥ 0; a compressive b̄ < 0 is left to the Krylov method),
+    q = Δt η² ε κ̄/(Ca Pe)."""
+    tau = dt / phys.Pe
+    return tau * eta * eps * max(b_bar, 0.0), tau * eta**2 * eps * kappa_bar / phys.Ca
+
+
+def attach(ksp: PETSc.KSP, ctx) -> None:
+    """Make ``ctx`` the python PC of ``ksp`` (FGMRES outside)."""
+    pc = ksp.getPC()
+    pc.setType(PETSc.PC.Type.PYTHON)
+    pc.setPythonContext(ctx)
+
+

@@ -1,0 +1,121 @@
+"""femvesicle.precond: the membrane block preconditioner (issue 12, docs/implicit.md).
+
+The symbol bound of the three-factor Schur approximation, and that FGMRES with
+MembranePC solves Step 1's system to the direct solution (φ to 1e-8 relative), with
+and without the periodic constraints, on 1 and 2 ranks.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import ufl
+from mpi4py import MPI
+from petsc4py import PETSc
+
+from femvesicle import config, precond
+from femvesicle.forms import energy as E
+from femvesicle.initial import initial_state
+from femvesicle.membrane import MembraneStep
+from femvesicle.meshes.box import mesh_from_config
+from femvesicle.solvers import field_index_sets
+
+
+@pytest.mark.parametrize("p, q", [(0.0, 1e-8), (1e-5, 1e-8), (1e-2, 1e-8), (1.0, 0.0), (3e-4, 1e-4)])
+def test_factor_coefficients_bound_the_symbol(p, q):
+    """∏(1 + s_i x) ≥ 1 + p x² + q x³ for x ≥ 0 with equal x³ coefficients, and the ratio
+    stays below 4 (bending-dominated) or 1 + a few (tension-dominated): the bound that
+    makes Ŝ spectrally equivalent to S for constant coefficients."""
+    s = precond.factor_coefficients(p, q)
+    assert min(s) >= 0.0
+    assert np.prod(s) == pytest.approx(q, rel=1e-9, abs=1e-300)
+    x = np.logspace(-3, 9, 4000)
+    prod = (1 + s[0] * x) * (1 + s[1] * x) * (1 + s[2] * x)
+    ratio = prod / (1 + p * x**2 + q * x**3)
+    assert ratio.min() >= 1.0 - 1e-12
+    assert ratio.max() <= 4.0 + 1e-9
+
+
+def membrane_system(boundary: str):
+    cfg = config.load(overrides=["mesh.h_membrane=0.1", "mesh.h_bulk=0.25", "interface.eps_phi=0.1",
+                                 "interface.eps_c=0.1", "physics.flow='shear'",
+                                 f"physics.boundary='{boundary}'", "time.dt=0.01"])
+    mesh, _, ft = mesh_from_config(MPI.COMM_WORLD, cfg)
+    st = initial_state(mesh, ft, cfg)
+    step = MembraneStep(st, cfg)
+    step.dt.value = 0.01
+    step.tau.value = E.area_tension(step.area(), st.S0, cfg.physics.M_s)
+    step._b()
+    step.system.assemble_matrix()
+    step.system.assemble_rhs()
+    return cfg, st, step
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("boundary", ["box_shear", "walls_periodic"])
+def test_membrane_pc_solves_step1(boundary):
+    """FGMRES + MembranePC to rtol 1e-12 reproduces MUMPS's φ to 1e-8 (relative to max |φ|)
+    in few iterations (Ca = 36, Δt = 0.01, ε = h = 0.1: 17 measured serial, box_shear)."""
+    cfg, st, step = membrane_system(boundary)
+    s = step.system
+    s.solve("membrane step (direct)")
+    x_direct = s.x.copy()
+    fields = field_index_sets(step.W)
+    p, q = precond.symbol_coefficients(0.01, cfg.physics, cfg.interface.eps_phi, cfg.physics.Cs)
+    ctx = precond.MembranePC(step.space, fields, st.phi, ufl.TrialFunctions(step.W)[0],
+                             ufl.TestFunctions(step.W)[0], lambda: (p, q), "test_mpc_")
+    ksp = PETSc.KSP().create(MPI.COMM_WORLD)
+    ksp.setOperators(s.A)
+    ksp.setType("fgmres")
+    ksp.setGMRESRestart(100)
+    ksp.setTolerances(rtol=1e-12, atol=0.0, max_it=100)
+    precond.attach(ksp, ctx)
+    x = s.x.duplicate()  # ghosted, the system's layout
+    ksp.solve(s.b, x)
+    assert ksp.getConvergedReason() > 0, ksp.getConvergedReason()
+    assert ksp.getIterationNumber() <= 40
+    step.space.finish(x)  # ghosts and (periodic) the slave values, as LinearSystem.solve does
+    a, b = x.getSubVector(fields[0]), x_direct.getSubVector(fields[0])
+    d = a.copy()
+    d.axpy(-1.0, b)
+    assert d.norm(PETSc.NormType.INFINITY) <= 1e-8 * b.norm(PETSc.NormType.INFINITY)
+    # the preconditioner is not the identity: plain GMRES does not get there in as many iterations
+    plain = PETSc.KSP().create(MPI.COMM_WORLD)
+    plain.setOperators(s.A)
+    plain.setType("gmres")
+    plain.getPC().setType("jacobi")
+    plain.setTolerances(rtol=1e-12, atol=0.0, max_it=ksp.getIterationNumber())
+    y = s.A.createVecRight()
+    plain.solve(s.b, y)
+    assert plain.getConvergedReason() <= 0
+    x.restoreSubVector(fields[0], a)
+    x_direct.restoreSubVector(fields[0], b)
+    for obj in (ksp, plain, x, y, x_direct, d):
+        obj.destroy()
+    step.destroy()
+
+
+@pytest.mark.mpi
+def test_membrane_step_block_solver_matches_direct():
+    """solver.membrane = "block" in MembraneStep: five no-flow steps give the φ of "direct" to
+    1e-8, with F non-increasing (the energy law of Step 1) and ∫φ conserved."""
+    from femvesicle.membrane import relax
+
+    from helpers import check_relaxation
+
+    phis = {}
+    base = ["mesh.h_membrane=0.1", "mesh.h_bulk=0.25", "interface.eps_phi=0.1", "interface.eps_c=0.1", "time.dt=0.01"]
+    mesh, _, ft = mesh_from_config(MPI.COMM_WORLD, config.load(overrides=base))
+    for mode in ("direct", "block"):
+        cfg = config.load(overrides=base + [f"solver.membrane='{mode}'"])
+        st = initial_state(mesh, ft, cfg)
+        step = MembraneStep(st, cfg)
+        energies = relax(st, cfg, 5, dt=0.01, step=step)
+        check_relaxation(energies)
+        if mode == "block":
+            assert step.system.total.iterations <= 5 * 25  # 83 measured (1 and 2 ranks)
+            assert step.pc.applications >= step.system.total.iterations  # the block PC did the solves
+        phis[mode] = st.phi.x.array[: st.V.dofmap.index_map.size_local].copy()
+        step.destroy()
+    comm = MPI.COMM_WORLD
+    diff = comm.allreduce(float(np.abs(phis["block"] - phis["direct"]).max(initial=0.0)), op=MPI.MAX)
+    assert diff <= 1e-8
