@@ -2,12 +2,12 @@
 FGMRES iterations, seconds and Poisson units against MUMPS, over meshes, Δt and Ca.
 
     .venv/bin/python benchmarks/membrane_pc.py [--dim 2|3] [--h H ...] [--eps EPS ...]
-        [--dt DT ...] [--Ca CA ...] [--degree 1|2] [--rtol R]
+        [--dt DT ...] [--Ca CA ...] [--degree 1|2] [--rtol R] [--schur product|lumped-lu|lumped-amg|lumped-ilu]
 
 For every combination: the membrane system (φ, ω, g) of the first step from the
 analytic profile (forms/membrane.py, the default ellipse in 2D; in 3D the small box
 [1.2, 1, 1] with the ellipsoid (0.6, 0.45, 0.45), h_bulk = max(0.4, 2h), band 0.25),
-solved by MUMPS and by FGMRES(100) to rtol (default 10⁻¹⁰) with MembranePC. Printed:
+the initial state of femvesicle.initial (the library's default vesicle and composition), solved by MUMPS and by FGMRES(100) to rtol (default 10⁻¹⁰) with MembranePC. Printed:
 dofs, iterations, V-cycles, seconds of each, the "unit" of issue 12 (one P1 Poisson
 solve, CG + BoomerAMG, rtol 10⁻⁸, on the same mesh in the same process), and
 max |φ_iterative − φ_direct| / max |φ_direct|. A failed FGMRES prints its reason.
@@ -24,12 +24,62 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 from coupled_step import peak_rss_gb, poisson_unit
-from membrane_step import initial_state
 from femvesicle import config, precond
 from femvesicle.forms import energy as E
+from femvesicle.initial import initial_state
 from femvesicle.io import quiet_jit_logging
 from femvesicle.membrane import MembraneStep
+from femvesicle.meshes.box import mesh_from_config
 from femvesicle.solvers import field_index_sets
+
+
+class LumpedSchurPC(precond.MembranePC):
+    """MembranePC with Ŝ = S_L, the Schur complement with the row-sum lumped mass D for M⁻¹,
+
+        S_L = J₀₀ − J₀₂ D⁻¹ (J₂₀ − J₂₁ D⁻¹ J₁₀)
+
+    (sparse: three rings of neighbours), solved by ``inner`` (options prefix ``sl_``):
+    "lu" (MUMPS, exact: the quality of the approximation S ≈ S_L alone), "amg" (GMRES +
+    BoomerAMG to rtol 10⁻²) or "ilu" (GMRES + ILU(2) to rtol 10⁻²). A diagnostic: the
+    elimination of ω and g stays MembranePC's."""
+
+    def __init__(self, *args, inner: str = "lu", **kw):
+        super().__init__(*args, **kw)
+        self.inner, self.S_L, self.ksp_S, self.inner_its = inner, None, None, 0
+
+    def setUp(self, pc):
+        super().setUp(pc)
+        B = self.blocks
+        d = B["M"].getRowSum()
+        d.reciprocal()
+        T = B["10"].copy()
+        T.diagonalScale(L=d)  # D⁻¹ J₁₀
+        Y = B["21"].matMult(T)
+        Y.axpy(-1.0, B["20"], structure=PETSc.Mat.Structure.DIFFERENT_NONZERO_PATTERN)
+        Y.diagonalScale(L=d)  # D⁻¹ (J₂₁ D⁻¹ J₁₀ − J₂₀)
+        S = B["02"].matMult(Y)
+        S.axpy(1.0, B["00"], structure=PETSc.Mat.Structure.DIFFERENT_NONZERO_PATTERN)
+        for obj in (T, Y, self.S_L, self.ksp_S):
+            if obj is not None:
+                obj.destroy()
+        self.S_L = S
+        opts = {"lu": {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"},
+                "amg": {"ksp_type": "gmres", "pc_type": "hypre", "ksp_rtol": 1e-2, "ksp_max_it": 100},
+                "ilu": {"ksp_type": "gmres", "pc_type": "ilu", "pc_factor_levels": 2, "ksp_rtol": 1e-2,
+                        "ksp_max_it": 100}}[self.inner]
+        self.ksp_S = precond._inner_ksp(S.getComm(), "sl_", S, opts)
+        self.ksp_S.setUp()
+
+    def _schur_inverse(self, r, z):
+        self.ksp_S.solve(r, z)
+        self.inner_its += self.ksp_S.getIterationNumber()
+
+    def destroy(self, pc=None):
+        super().destroy(pc)
+        for obj in (self.S_L, self.ksp_S):
+            if obj is not None:
+                obj.destroy()
+        self.S_L = self.ksp_S = None
 
 
 def config_for(dim: int, h: float, eps: float, dt: float, Ca: float, degree: int):
@@ -53,9 +103,10 @@ def mean_tension(step, st, eps) -> float:
     return num / den
 
 
-def run_case(cfg, dt: float, rtol: float, unit_cache: dict):
+def run_case(cfg, dt: float, rtol: float, unit_cache: dict, schur: str = "product"):
     comm = MPI.COMM_WORLD
-    st = initial_state(cfg)
+    mesh, _, ft = mesh_from_config(comm, cfg)
+    st = initial_state(mesh, ft, cfg)
     step = MembraneStep(st, cfg)
     s = step.system
     step.dt.value = dt
@@ -72,8 +123,8 @@ def run_case(cfg, dt: float, rtol: float, unit_cache: dict):
     p, q = precond.symbol_coefficients(dt, cfg.physics, eps, mean_tension(step, st, eps))
     W = step.W
     fields = field_index_sets(W)
-    ctx = precond.MembranePC(step.space, fields, st.phi, ufl.TrialFunctions(W)[0], ufl.TestFunctions(W)[0],
-                             lambda: (p, q), "mpc_")
+    args = (step.space, fields, st.phi, ufl.TrialFunctions(W)[0], ufl.TestFunctions(W)[0], lambda: (p, q), "mpc_")
+    ctx = precond.MembranePC(*args) if schur == "product" else LumpedSchurPC(*args, inner=schur.split("-")[1])
     ksp = PETSc.KSP().create(comm)
     ksp.setOperators(s.A)
     ksp.setType("fgmres")
@@ -96,7 +147,8 @@ def run_case(cfg, dt: float, rtol: float, unit_cache: dict):
     if key not in unit_cache:
         unit_cache[key] = poisson_unit(st.mesh)
     unit = unit_cache[key]
-    out = dict(dofs=s.A.getSize()[0], its=ksp.getIterationNumber(), reason=reason, vcycles=ctx.vcycles,
+    out = dict(dofs=s.A.getSize()[0], its=ksp.getIterationNumber(), reason=reason,
+               vcycles=ctx.vcycles if schur == "product" else ctx.inner_its,
                t_iter=t_iter, t_direct=t_direct, unit=unit, rel=rel, s=ctx.s)
     for obj in (ksp, x, x_direct, diff):
         obj.destroy()
@@ -114,17 +166,20 @@ def main() -> None:
     ap.add_argument("--Ca", type=float, nargs="+", default=[36.0, 0.01])
     ap.add_argument("--degree", type=int, default=1)
     ap.add_argument("--rtol", type=float, default=1e-10)
+    ap.add_argument("--schur", choices=("product", "lumped-lu", "lumped-amg", "lumped-ilu"), default="product",
+                    help="Ŝ: MembranePC's three-factor product, or the lumped-mass S_L (LumpedSchurPC) "
+                    "by LU, GMRES + BoomerAMG or GMRES + ILU(2); the V-cycle column then counts inner iterations")
     a = ap.parse_args()
     quiet_jit_logging()
     hs = a.h or ([0.05, 0.025] if a.dim == 2 else [0.1, 0.07])
     comm = MPI.COMM_WORLD
     units: dict = {}
     if comm.rank == 0:
-        print(f"{a.dim}D, P{a.degree}, FGMRES rtol {a.rtol:g}, {comm.size} rank(s)")
+        print(f"{a.dim}D, P{a.degree}, FGMRES rtol {a.rtol:g}, Schur approximation {a.schur}, {comm.size} rank(s)")
         print(f"{'h':>6} {'eps':>5} {'dt':>7} {'Ca':>6} {'dofs':>8} {'its':>5} {'V-cyc':>6} {'iter s':>7} "
               f"{'units':>6} {'direct s':>8} {'units':>6} {'phi rel diff':>12}  s1, s2, s3")
     for h, eps, dt, Ca in itertools.product(hs, a.eps, a.dt, a.Ca):
-        r = run_case(config_for(a.dim, h, eps, dt, Ca, a.degree), dt, a.rtol, units)
+        r = run_case(config_for(a.dim, h, eps, dt, Ca, a.degree), dt, a.rtol, units, a.schur)
         if comm.rank == 0:
             its = f"{r['its']}" if r["reason"] > 0 else f"fail({r['reason']})"
             print(f"{h:6.3g} {eps:5.3g} {dt:7.1e} {Ca:6.3g} {r['dofs']:8d} {its:>5} {r['vcycles']:6d} "
