@@ -120,11 +120,21 @@ def _factor_info(ksp: PETSc.KSP) -> tuple[int | None, str]:
         return None, f"PC type {ksp.getPC().getType()}"
 
 
-def _raise_workspace(prefix: str) -> int:
+#: the cap of ICNTL(14) for those retries (percent over MUMPS's own estimate). Why: the retries
+#: doubled it without bound, one doubling per failed factorization; a 2D run (V2, d2 = 0.25, ε =
+#: 0.05, 135k dofs) reached 1600 after four failures and was killed by the OOM killer at 16 GB.
+MUMPS_WORKSPACE_MAX = 800
+
+
+def _raise_workspace(prefix: str) -> int | None:
     """Double MUMPS's workspace relaxation ICNTL(14) for the KSPs of ``prefix`` (kept as a
-    default of ours, make_ksp); returns the new value."""
+    default of ours, make_ksp), up to MUMPS_WORKSPACE_MAX; returns the new value, or None
+    when it is at the cap already (it is left there)."""
     opts, key = PETSc.Options(), "mat_mumps_icntl_14"
-    new = 2 * opts.getInt(prefix + key, 20)
+    current = opts.getInt(prefix + key, 20)
+    if current >= MUMPS_WORKSPACE_MAX:
+        return None
+    new = min(2 * current, MUMPS_WORKSPACE_MAX)
     opts.setValue(prefix + key, new)
     if (prefix, key) in _DEFAULTED:
         _DEFAULTED[(prefix, key)] = opts.getString(prefix + key)
@@ -404,7 +414,9 @@ class LinearSystem:
                     code, info = _factor_info(self.ksp)
                     more = ""
                     if code in MUMPS_WORKSPACE:
-                        more = f", with ICNTL(14) = {_raise_workspace(self.ksp.getOptionsPrefix())}"
+                        new = _raise_workspace(self.ksp.getOptionsPrefix())
+                        more = (f", with ICNTL(14) = {new}" if new is not None
+                                else f" (ICNTL(14) stays at its cap {MUMPS_WORKSPACE_MAX})")
                     logging.getLogger("femvesicle").info("%s: the preconditioner failed to build (%s); "
                                                          "redoing its analysis%s", what, info, more)
                     self._reset_pc()
