@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/coupled_blocks.py [--dim 2|3] [--h H] [--eps EPS] [--dt DT]
         [--Ca CA] [--order membrane|flow] [--flow lu|schur-amg|pencil [--u-amg] [--inner-rtol R]]
+        [--membrane lu|mpc [--membrane-rtol R]]
         [--direct] [--opts "k=v ..."]
 
 Assembles the Jacobian of the first Newton iteration (from the initial state) on
@@ -15,6 +16,9 @@ flow group under the prefix ``fieldsplit_flow_``, settable with ``--opts``); ``-
 makes it one application of the lower Schur factorization of benchmarks/flow_schur.py with
 the one-pencil (p̂, λ̂) block (``--u-amg``: A by one BoomerAMG V-cycle; ``--inner-rtol R``: an
 inner FGMRES on the flow group to R instead of one application).
+``--membrane mpc``: the membrane group as a multiplicative fieldsplit, (φ, ω, g) by
+femvesicle.precond.MembranePC and (c, ω_c, b̃) by LU (``--membrane-rtol R``: an inner FGMRES
+on (φ, ω, g) to R).
 ``--direct``: a MUMPS LU of the whole system instead. Prints the outer
 iterations, seconds and the true relative residual. Serial.
 """
@@ -79,6 +83,11 @@ def main() -> None:
                     "the flow group to this tolerance (default: one application)")
     ap.add_argument("--u-amg", action="store_true", help="--flow pencil: A by one BoomerAMG V-cycle "
                     "(strong threshold 0.5) instead of LU")
+    ap.add_argument("--membrane", choices=("lu", "mpc"), default="lu",
+                    help="the membrane group by LU, or (mpc) as a multiplicative fieldsplit: (φ, ω, g) by "
+                    "femvesicle.precond.MembranePC, (c, ω_c, b̃) by LU")
+    ap.add_argument("--membrane-rtol", type=float, default=None, help="--membrane mpc: an inner FGMRES on "
+                    "the (φ, ω, g) block to this tolerance (default: one application)")
     ap.add_argument("--direct", action="store_true")
     ap.add_argument("--opts", default="", help="extra PETSc options, 'key=value ...' (no leading -)")
     a = ap.parse_args()
@@ -131,6 +140,9 @@ def main() -> None:
             if g == "flow" and a.flow == "pencil":
                 pencil_flow(sub, A, step, cfg, indices, IS, a.u_amg, comm, a.inner_rtol)
                 continue
+            if g == "membrane" and a.membrane == "mpc":
+                mpc_membrane(sub, step, cfg, iss, indices, IS, a.dt, a.membrane_rtol)
+                continue
             if g == "flow" and a.flow == "schur-amg":
                 gf = indices(FLOW)
                 u = np.searchsorted(gf, indices(("u",)))
@@ -152,6 +164,40 @@ def main() -> None:
     label = "direct (MUMPS)" if a.direct else f"{a.order} first, flow {a.flow}"
     print(f"{label}: reason {ksp.getConvergedReason()}, {ksp.getIterationNumber()} iterations, "
           f"{time.perf_counter() - t0:.1f} s, relative residual {r.norm() / b.norm():.2e}")
+
+
+def mpc_membrane(sub, step, cfg, iss, indices, IS, dt, inner_rtol=None) -> None:
+    """The membrane group as a multiplicative fieldsplit: (φ, ω, g) by MembranePC (one
+    application, or an inner FGMRES to ``inner_rtol``), then (c, ω_c, b̃) by MUMPS. The symbol's
+    tension b̄ is Cs (c = −1 on the membrane)."""
+    import ufl
+
+    from femvesicle import precond
+
+    gm = indices(MEMBRANE)
+    pog, comp = indices(("phi", "omega", "g")), indices(("c", "omega_c", "b"))
+    sub.setType("preonly")
+    spc = sub.getPC()
+    spc.setType("fieldsplit")
+    spc.setFieldSplitIS(("pog", IS(np.searchsorted(gm, pog))), ("comp", IS(np.searchsorted(gm, comp))))
+    spc.setFieldSplitType(PETSc.PC.CompositeType.MULTIPLICATIVE)
+    spc.setUp()
+    k3, kc = spc.getFieldSplitSubKSP()
+    kc.setType("preonly")
+    kc.getPC().setType("lu")
+    kc.getPC().setFactorSolverType("mumps")
+    if inner_rtol is None:
+        k3.setType("preonly")
+    else:
+        k3.setType("fgmres")
+        k3.setTolerances(rtol=inner_rtol, max_it=300)
+        k3.setGMRESRestart(300)
+    local = [IS(np.searchsorted(pog, indices((f,)))) for f in ("phi", "omega", "g")]
+    p, q = precond.symbol_coefficients(dt, cfg.physics, cfg.interface.eps_phi, cfg.physics.Cs)
+    i = FIELDS.index("phi")
+    ctx = precond.MembranePC(step.space, local, step.state.phi, ufl.TrialFunctions(step.W)[i],
+                             ufl.TestFunctions(step.W)[i], lambda: (p, q), "mpc_", phi_dofs=iss[i])
+    precond.attach(k3, ctx)
 
 
 def pencil_flow(sub, A, step, cfg, indices, IS, u_amg, comm, inner_rtol=None) -> None:

@@ -103,10 +103,14 @@ class MembranePC:
             at the time of the set-up (Δt changes).
         prefix: options prefix of the inner solvers: ``<prefix>H_`` (AMG), ``<prefix>mass_`` (CG).
         qdeg: quadrature degree of the M, K_m and K_w forms.
+        phi_dofs: the φ dofs in the numbering of ``space`` (where M, K_m, K_w are assembled),
+            when ``fields`` number the rows of a sub-matrix (a fieldsplit group); default fields[0].
     """
 
-    def __init__(self, space, fields, phi, trial, test, coefficients, prefix: str, qdeg: int | None = None):
+    def __init__(self, space, fields, phi, trial, test, coefficients, prefix: str, qdeg: int | None = None,
+                 phi_dofs=None):
         self.space, self.fields, self.coefficients, self.prefix = space, list(fields), coefficients, prefix
+        self.phi_dofs = phi_dofs if phi_dofs is not None else self.fields[0]
         dx = ufl.dx(domain=space.V.mesh, metadata={} if qdeg is None else {"quadrature_degree": qdeg})
         m = abs(E.mobility(phi))
         w1, w2 = m, m**WEIGHT_EXPONENT
@@ -134,9 +138,10 @@ class MembranePC:
         self._big_M = self.space.matrix(self._a_M, A=self._big_M)
         self._big_K = self.space.matrix(self._a_K, A=self._big_K)
         self._big_K2 = self.space.matrix(self._a_K2, A=self._big_K2)
-        M = self._big_M.createSubMatrix(IS0, IS0, submat=self.blocks.get("M"))
-        K = self._big_K.createSubMatrix(IS0, IS0, submat=self.blocks.get("K"))
-        K2 = self._big_K2.createSubMatrix(IS0, IS0, submat=self.blocks.get("K2"))
+        I = self.phi_dofs
+        M = self._big_M.createSubMatrix(I, I, submat=self.blocks.get("M"))
+        K = self._big_K.createSubMatrix(I, I, submat=self.blocks.get("K"))
+        K2 = self._big_K2.createSubMatrix(I, I, submat=self.blocks.get("K2"))
         self.blocks["M"], self.blocks["K"], self.blocks["K2"] = M, K, K2
         p, q = self.coefficients()
         self.s = factor_coefficients(p, q)
