@@ -83,9 +83,15 @@ def main() -> None:
                     "the flow group to this tolerance (default: one application)")
     ap.add_argument("--u-amg", action="store_true", help="--flow pencil: A by one BoomerAMG V-cycle "
                     "(strong threshold 0.5) instead of LU")
-    ap.add_argument("--membrane", choices=("lu", "mpc"), default="lu",
+    ap.add_argument("--membrane", choices=("lu", "mpc", "split-lu"), default="lu",
                     help="the membrane group by LU, or (mpc) as a multiplicative fieldsplit: (φ, ω, g) by "
-                    "femvesicle.precond.MembranePC, (c, ω_c, b̃) by LU")
+                    "femvesicle.precond.MembranePC, (c, ω_c, b̃) by LU; split-lu: the split of "
+                    "--membrane-groups with LU blocks")
+    ap.add_argument("--symmetric", action="store_true",
+                    help="--membrane split-lu or mpc: the membrane group's split symmetric multiplicative "
+                    "(a forward and a backward sweep)")
+    ap.add_argument("--membrane-groups", default="phi,omega,g|c,omega_c,b",
+                    help="--membrane split-lu: the two groups, multiplicative, first first")
     ap.add_argument("--membrane-rtol", type=float, default=None, help="--membrane mpc: an inner FGMRES on "
                     "the (φ, ω, g) block to this tolerance (default: one application)")
     ap.add_argument("--direct", action="store_true")
@@ -141,7 +147,23 @@ def main() -> None:
                 pencil_flow(sub, A, step, cfg, indices, IS, a.u_amg, comm, a.inner_rtol)
                 continue
             if g == "membrane" and a.membrane == "mpc":
-                mpc_membrane(sub, step, cfg, iss, indices, IS, a.dt, a.membrane_rtol)
+                mpc_membrane(sub, step, cfg, iss, indices, IS, a.dt, a.membrane_rtol, a.symmetric)
+                continue
+            if g == "membrane" and a.membrane == "split-lu":
+                first, second = (tuple(x.split(",")) for x in a.membrane_groups.split("|"))
+                gm = indices(MEMBRANE)
+                sub.setType("preonly")
+                spc = sub.getPC()
+                spc.setType("fieldsplit")
+                spc.setFieldSplitIS(("m1", IS(np.searchsorted(gm, indices(first)))),
+                                    ("m2", IS(np.searchsorted(gm, indices(second)))))
+                spc.setFieldSplitType(PETSc.PC.CompositeType.SYMMETRIC_MULTIPLICATIVE if a.symmetric
+                                      else PETSc.PC.CompositeType.MULTIPLICATIVE)
+                spc.setUp()
+                for k in spc.getFieldSplitSubKSP():
+                    k.setType("preonly")
+                    k.getPC().setType("lu")
+                    k.getPC().setFactorSolverType("mumps")
                 continue
             if g == "flow" and a.flow == "schur-amg":
                 gf = indices(FLOW)
@@ -166,7 +188,7 @@ def main() -> None:
           f"{time.perf_counter() - t0:.1f} s, relative residual {r.norm() / b.norm():.2e}")
 
 
-def mpc_membrane(sub, step, cfg, iss, indices, IS, dt, inner_rtol=None) -> None:
+def mpc_membrane(sub, step, cfg, iss, indices, IS, dt, inner_rtol=None, symmetric=False) -> None:
     """The membrane group as a multiplicative fieldsplit: (φ, ω, g) by MembranePC (one
     application, or an inner FGMRES to ``inner_rtol``), then (c, ω_c, b̃) by MUMPS. The symbol's
     tension b̄ is Cs (c = −1 on the membrane)."""
@@ -180,7 +202,8 @@ def mpc_membrane(sub, step, cfg, iss, indices, IS, dt, inner_rtol=None) -> None:
     spc = sub.getPC()
     spc.setType("fieldsplit")
     spc.setFieldSplitIS(("pog", IS(np.searchsorted(gm, pog))), ("comp", IS(np.searchsorted(gm, comp))))
-    spc.setFieldSplitType(PETSc.PC.CompositeType.MULTIPLICATIVE)
+    spc.setFieldSplitType(PETSc.PC.CompositeType.SYMMETRIC_MULTIPLICATIVE if symmetric
+                          else PETSc.PC.CompositeType.MULTIPLICATIVE)
     spc.setUp()
     k3, kc = spc.getFieldSplitSubKSP()
     kc.setType("preonly")
