@@ -117,6 +117,12 @@ ANDERSON_DT_FACTOR = 2.0
 #: now restores ∫ζ(φ)c after the iteration, so the tolerance is newton_tol's own: 99
 #: iterations instead of 134 over 12 steps (2D, ε = 0.05, h = ε/2), φ within 8·10⁻⁷.
 ANDERSON_TOL = 1.0
+#: a Newton update larger than this (``_change_measure``: |δφ| or |(1 − φ²)²δc|, fields of range
+#: 2) ends the step as diverged. Why: continuing assembles Jacobians at meaningless iterates,
+#: whose MUMPS factorizations then fail for want of workspace (INFOG(1) = −9) after minutes;
+#: measured on V2 d₂ = 0.25, ε = 0.05 at t = 5.54 (docs/implicit.md), and in 3D from the profile
+#: at Δt = 0.02 (updates 0.2, 1.0, 4.3, 28, 4.9·10³ before MUMPS stopped).
+DIVERGED_UPDATE = 1.0
 #: the first step of a run (from the initial state) may take this many times solver.newton_max
 INITIAL_LAYER_NEWTON = 3
 PREFIX = "coupled_"
@@ -371,6 +377,7 @@ class ImplicitCoupled:
             if self.multiplier:
                 tau_S += self._d_tau
             change = measure(sys.w.x.array)
+            self._check_diverged(change, dt)
             self.w.x.array[:] += sys.w.x.array
             remaining = newton_error(change, previous)
             log.debug("coupled Newton %d: max |dphi|, |(1 - phi^2)^2 dc| %.3e (remaining error ~%.1e), tau_S %.6g",
@@ -429,6 +436,7 @@ class ImplicitCoupled:
             x = np.append(self.w.x.array, tau_S)
             g = np.append(f, d_tau)
             if newton:  # the Newton update, and a Jacobian at the new iterate
+                self._check_diverged(change, dt)
                 newton_its += 1
                 if newton_its > self.newton_max:  # as many as solver.coupled = "direct" may take
                     break
@@ -472,6 +480,12 @@ class ImplicitCoupled:
         raise SolverError(f"coupled step: the Anderson iteration did not converge in {k + 1} iterations "
                           f"({self.refreshes} Jacobians so far; last change of phi or c {change:.3g} > "
                           f"solver.newton_tol = {self.newton_tol:g}) at t = {s.t:.6g}, dt = {dt:g}; reduce time.dt")
+
+    def _check_diverged(self, change: float, dt: float) -> None:
+        """SolverError when a Newton update exceeds DIVERGED_UPDATE (or is not finite)."""
+        if not change <= DIVERGED_UPDATE:
+            raise SolverError(f"coupled step: Newton diverged (update of phi or c {change:.3g} > {DIVERGED_UPDATE:g}) "
+                              f"at t = {self.state.t:.6g}, dt = {dt:g}; reduce time.dt")
 
     def _column_solve(self) -> Record:
         """x₁ = J⁻¹(−∂F/∂τ) into ``_x1`` (J: the system's matrix); the rhs ``b`` is kept."""

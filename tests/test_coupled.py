@@ -186,6 +186,27 @@ def test_rejected_step_leaves_no_trace():
     step.destroy()
 
 
+def test_diverging_newton_stops_before_a_meaningless_factorization():
+    """The library defaults at ε = h = 0.05, first step from the profile (docs/implicit.md,
+    "Known failure"): Newton's updates go 8.9e-3, 0.71, 0.34, 0.37, 0.16, 3.8, 19, 4.6e3 and
+    MUMPS then fails with INFOG(1) = −9 after 84 s, raising ICNTL(14) for the rest of the run.
+    The step must end as diverged at the first update above DIVERGED_UPDATE, with the State
+    untouched and ICNTL(14) at its default."""
+    from petsc4py import PETSc
+
+    from femvesicle import coupled as C
+
+    cfg, st, _ = setup(["mesh.h_membrane=0.05", "interface.eps_phi=0.05", "interface.eps_c=0.05",
+                        "solver.coupling='implicit'", "physics.flow='shear'", "solver.coupled='direct'"])
+    step = ImplicitCoupled(st, cfg)
+    before = st.phi.x.array.copy()
+    with pytest.raises(SolverError, match="diverged"):
+        step.advance(1e-5)
+    assert np.array_equal(st.phi.x.array, before)
+    assert PETSc.Options().getInt(C.PREFIX + "mat_mumps_icntl_14") == 200
+    step.destroy()
+
+
 def test_auto_dt_rows_on_output_times(tmp_path):
     """time.dt = "auto": rows at exactly k·output.interval, Δt grows from dt_min, the area is held."""
     cfg = config.load(overrides=COARSE + ["physics.flow='shear'", "physics.boundary='walls_periodic'",
