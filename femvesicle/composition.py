@@ -91,7 +91,7 @@ class CompositionStep:
         self.delta = fem.Constant(mesh, PETSc.ScalarType(i.delta_zeta))
         a, L = composition_forms(self.W, state.c, state.phi, self.phi_n, state.omega, state.u,
                                  cfg.physics, i.eps_phi, i.eps_c, self.dt, self.delta,
-                                 degree=state.degree)
+                                 degree=state.degree, c_well=i.c_well)
         #: periodic MPC on W with walls_periodic; plain dolfinx with box_shear
         self.space = phase_space(self.W, cfg)
         iterative = cfg.solver.composition == "iterative"

@@ -120,6 +120,10 @@ class InterfaceConfig:
     eps_c: float = key(0.05, "interface width ε_c of the l_o/l_d line in c", gt=0)
     delta_zeta: float = key(1e-6, "the constant added to ζ where it multiplies the unknowns of the composition step",
                             gt=0, lt=1)
+    c_well: str = key("taylor", "the double well's f'(c) in each composition step (split and implicit): taylor "
+                      "(the paper's f'(cⁿ) + f''(cⁿ)(c − cⁿ)) or stabilized (f'(cⁿ) + (c − cⁿ): a slope 1 = max f''/2 "
+                      "in place of f''(cⁿ), negative in the spinodal range |cⁿ| < 1/√3, so that the c system stays "
+                      "positive definite; docs/composition.md)", choices=("taylor", "stabilized"))
     reinit_every: float = key(0.0, "reset the profile tails of φ (|φ| > 0.9) to the equilibrium profile of its "
                               "φ = 0 set every this much time; ∫φ, ∫ζ_φ c kept (femvesicle/reinit.py, "
                               "docs/implicit.md); 0: never", ge=0)

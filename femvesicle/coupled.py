@@ -210,7 +210,8 @@ class ImplicitCoupled:
         self.w = fem.Function(W, name="coupled_iterate")
         F = forms.coupled_residual(W, self.w, state, self.tau, self.dt, p, i.eps_phi, i.eps_c, self.delta,
                                    qdeg=quadrature_degree(state.degree) or 2 * state.degree + 4,
-                                   u_inflow=None if mpc is not None else self.u_wall, degree=state.degree)
+                                   u_inflow=None if mpc is not None else self.u_wall, degree=state.degree,
+                                   c_well=i.c_well)
         J = ufl.derivative(F, self.w, ufl.TrialFunction(W))
         self.mode = cfg.solver.coupled
         iterative = self.mode == "iterative"

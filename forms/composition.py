@@ -64,26 +64,37 @@ def quadrature_degrees(degree: int = 1) -> tuple[int, int]:
 QUADRATURE_DEGREE_TIME, QUADRATURE_DEGREE = quadrature_degrees(1)
 
 
-def chemical_potential(c, c_old, omega, z, v, phys, eps_phi, eps_c, delta, eta_c=ETA):
+#: the slope S of f'(c) ≈ f'(cⁿ) + S (c − cⁿ) with c_well = "stabilized": max f'' / 2 on [−1, 1]
+#: (f'' = 3c² − 1 ≤ 2), the constant of the linearly stabilized scheme for a double well
+WELL_STABILIZATION = 1.0
+
+
+def chemical_potential(c, c_old, omega, z, v, phys, eps_phi, eps_c, delta, eta_c=ETA, c_well: str = "taylor"):
     """The ω_c row's c-terms, (bilinear in c, linear) parts of ∫ ζ ω_c v:
 
-        ∫ e_κσ'(cⁿ) v + Cn η_c ∫ [ z (f'(cⁿ) + f''(cⁿ)(c − cⁿ)) v/ε_c + ε_c (ζ + δ) ∇c·∇v ]
+        ∫ e_κσ'(cⁿ) v + Cn η_c ∫ [ z (f'(cⁿ) + s (c − cⁿ)) v/ε_c + ε_c (ζ + δ) ∇c·∇v ]
 
+    with s = f''(cⁿ) (``c_well = "taylor"``, the paper's Step 2) or s = WELL_STABILIZATION
+    (``"stabilized"``: the slope is never negative, so the c system stays positive definite
+    where cⁿ is in the spinodal range |cⁿ| < 1/√3; docs/composition.md).
     e_κσ = ``energy.coupling_density`` at ζ = z, ω = ωⁿ⁺¹ (module docstring)."""
+    if c_well not in ("taylor", "stabilized"):
+        raise ValueError(f"chemical_potential: c_well = {c_well!r} is not 'taylor' or 'stabilized'")
     e1 = E.d(lambda s: E.coupling_density(s, omega, z, phys, eps_phi), c_old)
     well = phys.Cn * eta_c * z / eps_c
-    a = well * fsecond(c_old) * c * v + phys.Cn * eta_c * eps_c * (z + delta) * ufl.inner(ufl.grad(c), ufl.grad(v))
-    return a, (e1 + well * (fprime(c_old) - fsecond(c_old) * c_old)) * v
+    slope = fsecond(c_old) if c_well == "taylor" else WELL_STABILIZATION
+    a = well * slope * c * v + phys.Cn * eta_c * eps_c * (z + delta) * ufl.inner(ufl.grad(c), ufl.grad(v))
+    return a, (e1 + well * (fprime(c_old) - slope * c_old)) * v
 
 
 def composition_forms(W, c_old, phi_new, phi_old, omega, u, phys, eps_phi, eps_c, dt, delta,
-                      degree: int = 1):
+                      degree: int = 1, c_well: str = "taylor"):
     """(a, L) of Step 2 on the mixed space W = Pk × Pk (c, ω_c), k = degree.
 
     c_old = cⁿ, phi_new = φⁿ⁺¹, phi_old = φⁿ, omega = ωⁿ⁺¹, u = uⁿ;
     phys: PhysicsConfig (Pe_Gamma, Cn, Ca, Cs, kappa_B, sigma_S); dt, delta:
     fem.Constant (or numbers); degree: k, which sets the quadrature
-    (``quadrature_degrees``). Rows: first the c-equation (test q), then the
+    (``quadrature_degrees``); c_well: the linearization of f'(c) (``chemical_potential``). Rows: first the c-equation (test q), then the
     ω_c-equation (test v), written as a(·) = L(·)::
 
         ∫ ζⁿ⁺¹ c q/Δt + (1/Pe_Γ)(ζⁿ⁺¹m(cⁿ)+δ)∇ω_c·∇q  = ∫ ζⁿ cⁿ q/Δt + ζⁿ cⁿ uⁿ·∇q
@@ -100,7 +111,7 @@ def composition_forms(W, c_old, phi_new, phi_old, omega, u, phys, eps_phi, eps_c
     dx_t = ufl.dx(domain=W.mesh, metadata={"quadrature_degree": q_t})
     grad, inner = ufl.grad, ufl.inner
 
-    a_mu, L_mu = chemical_potential(c, c_old, omega, z1, v, phys, eps_phi, eps_c, delta)
+    a_mu, L_mu = chemical_potential(c, c_old, omega, z1, v, phys, eps_phi, eps_c, delta, c_well=c_well)
     a = z1 * c * q / dt * dx_t + ((z1 * mobility(c_old) + delta) * inner(grad(omega_c), grad(q)) / phys.Pe_Gamma
                                   + z1 * omega_c * v - a_mu) * dx
     L = z0 * c_old * q / dt * dx_t + (z0 * c_old * inner(u, grad(q)) + L_mu) * dx

@@ -4,7 +4,8 @@ Backward Euler in (u, p, φ, ω, g, λ, c, ω_c, b̃)ⁿ⁺¹ on P2ᵈ × P1 × 
 u, p; k = mesh.degree), solved as one nonlinear system per step by Newton's method
 with the exact Jacobian (``ufl.derivative`` of ``coupled_residual``). Only the
 advection ∇·(uⁿ⊗uⁿ), the penalty tension τ_pen, and (as in the paper's Step 2) the
-mobility m(cⁿ), κ'(cⁿ), σ'(cⁿ) and the Taylor expansion of f'(c) about cⁿ are from tⁿ.
+mobility m(cⁿ), κ'(cⁿ), σ'(cⁿ) and the Taylor expansion of f'(c) about cⁿ (or its stabilized
+form, interface.c_well) are from tⁿ.
 The momentum equation is multiplied by Re (viscous units: p̂ = Re p, λ̂ = Re λ):
 
     Re (u − uⁿ)/Δt + Re ∇·(uⁿ⊗uⁿ) = ∇·(μ(φ)D(u)) − ∇p̂ + ∇·(ζ(φ)P(φ)λ̂) − φ∇g − ζ(φ)c∇ω_c
@@ -98,7 +99,7 @@ def _as_constants(phys, mesh, names):
 
 
 def coupled_residual(W, w, s, tau, dt, phys, eps, eps_c, delta, qdeg: int | None = None, u_inflow=None,
-                     degree: int = 1):
+                     degree: int = 1, c_well: str = "taylor"):
     """The residual F(w; tests) of the fully implicit coupled step on W (``mixed_element``):
     backward Euler in (u, p, φ, ω, g, λ, c, ω_c, b̃), with the iterate's φ and c everywhere
     except the Step 2 laws noted in the module docstring (m(cⁿ), e_κσ'(cⁿ), f'(c) about cⁿ).
@@ -115,6 +116,7 @@ def coupled_residual(W, w, s, tau, dt, phys, eps, eps_c, delta, qdeg: int | None
         u_inflow: the wall velocity on in/outflow faces (box_shear), or None.
         degree: k, for the c time derivative's quadrature (6k: ∫ζc exact,
             forms.composition.quadrature_degrees).
+        c_well: the linearization of f'(c) about cⁿ (forms.composition.chemical_potential).
     """
     u, p, phi, om, g, lam, c, om_c, b = ufl.split(w)
     v, q, psi, chi, r, wl, qc, vc, sb = ufl.TestFunctions(W)
@@ -140,7 +142,7 @@ def coupled_residual(W, w, s, tau, dt, phys, eps, eps_c, delta, qdeg: int | None
           - q * div(u)
           + z * inner(Pn, grad(u)) * wl - phys.xi * eps**2 * phi**2 * inner(grad(lam), grad(wl))) * dx
     # composition (the c row times Δt), as Step 2 (forms/composition.py) at the iterate
-    a_mu, L_mu = chemical_potential(c, s.c, om, z, vc, phys, eps, eps_c, delta)
+    a_mu, L_mu = chemical_potential(c, s.c, om, z, vc, phys, eps, eps_c, delta, c_well=c_well)
     F += (z * c - E.zeta(s.phi, eps) * s.c) * qc * dx_t
     F += (dt * surface_transport(z, c, u, qc)
           + dt / phys.Pe_Gamma * (z * E.mobility(s.c) + delta) * inner(grad(om_c), grad(qc))

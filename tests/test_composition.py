@@ -393,3 +393,24 @@ def test_soft_phase_gathers_at_tips(kappa_B):
         assert d > 0.05, d
     else:
         assert abs(d) < 1e-8, d
+
+
+def test_stabilized_well_is_energy_stable_at_large_dt():
+    """interface.c_well = "stabilized" (f'(cⁿ) + (c − cⁿ), forms.composition.chemical_potential):
+    from a spinodal start (c = 0.05 × noise) at Δt = 0.05, about 13 spinodal times τ, the line
+    energy never increases in 30 steps and c stays within ±1.05. The paper's Taylor
+    linearization puts f''(cⁿ) < 0 into the implicit part there: with the same start and Δt its
+    energy grows by 10⁵–10⁶ and c reaches ±80 (measured −82.8/+80.8), which the first assertion
+    checks so that this test keeps showing why the option exists."""
+    out = {}
+    for mode in ("taylor", "stabilized"):
+        cfg = make_cfg(eps=0.05).replace(interface={"c_well": mode})
+        st = fixed_state(cfg, h0=0.2, c0=lambda x: 0.05 * (hash01(x, 3) - 0.5))
+        rows = _coarsening_run(cfg, st, 30, lambda k: 0.05)
+        E_ = np.array([r["E"] for r in rows])
+        out[mode] = (np.diff(E_).max() / E_[0], min(r["lo"] for r in rows), max(r["hi"] for r in rows))
+    assert 0.05 / spinodal_time(make_cfg(eps=0.05)) > 10
+    assert out["taylor"][0] > 1.0 and max(-out["taylor"][1], out["taylor"][2]) > 10
+    growth, lo, hi = out["stabilized"]
+    assert growth <= 1e-10, growth
+    assert lo >= -1.05 and hi <= 1.05, (lo, hi)
