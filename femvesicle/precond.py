@@ -33,8 +33,9 @@ membrane, where S ≈ M: 63 % of the eigenvalues below 0.1. m^{1/4} is the compr
 measured best (docs/implicit.md).
 
 Use it with a flexible Krylov method (FGMRES): the mass solves are inexact CG.
-Not selected by any solver option yet: at Ca = 0.01 it does not reach 10⁻¹⁰ in 300
-iterations on the finer meshes (docs/implicit.md).
+`solver.membrane = "block"` selects it in Step 1 (femvesicle/membrane.py), as an experimental
+choice: at Ca = 0.01 it does not reach 10⁻¹⁰ in 300 iterations on the finer meshes, and it
+is not used in the coupled step yet (docs/implicit.md).
 """
 from __future__ import annotations
 
