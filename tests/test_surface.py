@@ -263,3 +263,21 @@ def test_a_droplet_below_the_area_floor_is_not_a_membrane(box):
     st = _fields(box, phi, lambda x: np.ones(x.shape[1]))
     assert surface.surface_domains(st).n_membranes == 1
     assert surface.surface_domains(st, min_fraction=0.0).n_membranes == 2  # the speck is there
+
+
+@pytest.mark.mpi
+def test_ghost_values_are_taken_from_their_owners():
+    """Corrupted ghost entries of φ and c (as a field interpolated without a scatter can have,
+    in the last bits) give the same domains: extract_membrane takes ghosts from their owners."""
+    msh = _box(MPI.COMM_WORLD, n=18)
+    clean = surface.surface_domains(_fields(msh, sphere_phi, ring_c(0.15, gaps=[(0.0, 0.3), (math.pi, 0.3)])))
+    st = _fields(msh, sphere_phi, ring_c(0.15, gaps=[(0.0, 0.3), (math.pi, 0.3)]))
+    for f in (st.phi, st.c):
+        n_own = f.function_space.dofmap.index_map.size_local
+        f.x.array[n_own:] = -f.x.array[n_own:]  # every ghost on the wrong side
+    bad = surface.surface_domains(st)
+    if MPI.COMM_WORLD.rank == 0:
+        assert (bad.n_ld, bad.n_lo) == (clean.n_ld, clean.n_lo) == (2, 1)
+        for da, db in zip(clean.ld + clean.lo, bad.ld + bad.lo):
+            assert (da.chi, da.n_boundaries) == (db.chi, db.n_boundaries)
+            assert da.area == pytest.approx(db.area, rel=1e-12)
