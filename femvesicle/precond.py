@@ -122,6 +122,8 @@ class MembranePC:
         self.blocks = {}
         self.H, self.ksp_H, self.ksp_M = [], [], []
         self.s = (0.0, 0.0, 0.0)
+        self._factor = []  # factor i of Ŝ is ksp_H[_factor[i]]
+        self._v, self._w = [], []
         self.applications = 0
         self.vcycles = 0
 
@@ -146,16 +148,21 @@ class MembranePC:
         self.blocks["M"], self.blocks["K"], self.blocks["K2"] = M, K, K2
         p, q = self.coefficients()
         self.s = factor_coefficients(p, q)
+        # one factor per distinct (weight, s): H₂ = H₃ when s₂ = s₃ (built and set up once)
         for H in self.H:
             H.destroy()
-        self.H = []
-        for i, s in enumerate(self.s):
-            H = M.duplicate(copy=True)
-            H.axpy(s, K if i == 0 else K2, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
-            self.H.append(H)
         for k in self.ksp_H:
             k.destroy()
-        self.ksp_H = [_inner_ksp(comm, f"{self.prefix}H_", H, AMG) for H in self.H]
+        self.H, self.ksp_H, self._factor, built = [], [], [], {}
+        for i, s in enumerate(self.s):
+            key = (i == 0, s)
+            if key not in built:
+                H = M.duplicate(copy=True)
+                H.axpy(s, K if i == 0 else K2, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+                self.H.append(H)
+                self.ksp_H.append(_inner_ksp(comm, f"{self.prefix}H_", H, AMG))
+                built[key] = len(self.H) - 1
+            self._factor.append(built[key])
         if not self.ksp_M:
             self.ksp_M = [_inner_ksp(comm, f"{self.prefix}mass_", self.blocks[b], MASS) for b in ("11", "22")]
         else:
@@ -163,13 +170,14 @@ class MembranePC:
                 k.setOperators(self.blocks[b])
         for k in self.ksp_H + self.ksp_M:
             k.setUp()
-        self._v = [self.blocks["00"].createVecLeft() for _ in range(6)]
-        self._w = [self.blocks["11"].createVecLeft() for _ in range(4)]
+        # work vectors: their layout changes only with the system's (a new mesh: a new PC)
+        if not self._v:
+            self._v = [self.blocks["00"].createVecLeft() for _ in range(4)]
+            self._w = [self.blocks["11"].createVecLeft() for _ in range(4)]
 
     # ------------------------------------------------------------ apply
     def apply(self, pc, x, y):
         B = self.blocks
-        IS0, IS1, IS2 = self.fields
         r0, r1, r2 = (x.getSubVector(I) for I in self.fields)
         t1, t2, tmp, tmp2 = self._w
         self._mass(0, r1, t1)  # t₁ = J₁₁⁻¹ r₁
@@ -178,7 +186,7 @@ class MembranePC:
         tmp.aypx(-1.0, r2)
         self._mass(1, tmp, t2)
         # r̂ = r₀ − J₀₂ ĝ, φ = Ŝ⁻¹ r̂
-        rhat, phi, a, b, c, d = self._v
+        rhat, phi = self._v[:2]
         B["02"].mult(t2, rhat)
         rhat.aypx(-1.0, r0)
         self._schur_inverse(rhat, phi)
@@ -203,6 +211,7 @@ class MembranePC:
         ksp.solve(b, x)
         if ksp.getConvergedReason() <= 0:
             from femvesicle.solvers import SolverError
+            # petsc4py re-raises it from ksp.solve as it is (tests/test_precond.py)
             raise SolverError(f"MembranePC: the mass solve '{ksp.getOptionsPrefix()}' did not converge "
                               f"(reason {ksp.getConvergedReason()})")
 
@@ -213,7 +222,7 @@ class MembranePC:
         r.copy(a)
         order = [i for i, s in enumerate(self.s) if s > 0]
         for j, i in enumerate(order):
-            self.ksp_H[i].solve(a, b)
+            self.ksp_H[self._factor[i]].solve(a, b)
             self.vcycles += 1
             if j < len(order) - 1:
                 M.mult(b, a)
@@ -225,11 +234,11 @@ class MembranePC:
     def destroy(self, pc=None):
         """Free the blocks, factors and inner KSPs (PETSc calls it when the PC is destroyed;
         a second call does nothing)."""
-        objs = list(self.blocks.values()) + self.H + self.ksp_H + self.ksp_M + \
+        objs = list(self.blocks.values()) + self.H + self.ksp_H + self.ksp_M + self._v + self._w + \
             [m for m in (self._big_M, self._big_K, self._big_K2) if m is not None]
         for obj in objs:
             obj.destroy()
-        self.blocks, self.H, self.ksp_H, self.ksp_M = {}, [], [], []
+        self.blocks, self.H, self.ksp_H, self.ksp_M, self._v, self._w = {}, [], [], [], [], []
         self._big_M = self._big_K = self._big_K2 = None
 
 

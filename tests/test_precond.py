@@ -119,3 +119,38 @@ def test_membrane_step_block_solver_matches_direct():
     comm = MPI.COMM_WORLD
     diff = comm.allreduce(float(np.abs(phis["block"] - phis["direct"]).max(initial=0.0)), op=MPI.MAX)
     assert diff <= 1e-8
+
+
+@pytest.mark.mpi
+def test_failed_mass_solve_is_a_solver_error_and_equal_factors_are_built_once():
+    """An inner mass solve that does not converge ends the solve with a SolverError naming it
+    (petsc4py re-raises the python PC's exception as it is, so the step's retry logic sees
+    it); with s₂ = s₃ (bending-dominated
+    symbol, all q^{1/3}) H₂ = H₃ is one matrix and one AMG."""
+    from femvesicle.solvers import SolverError, solve
+    cfg, st, step = membrane_system("box_shear")
+    s = step.system
+    fields = field_index_sets(step.W)
+    q = 1e-6
+    ctx = precond.MembranePC(step.space, fields, st.phi, ufl.TrialFunctions(step.W)[0],
+                             ufl.TestFunctions(step.W)[0], lambda: (0.0, q), "test_mpcfail_")
+    opts = PETSc.Options()
+    opts["test_mpcfail_mass_ksp_max_it"] = 1
+    opts["test_mpcfail_mass_ksp_rtol"] = 1e-14
+    ksp = PETSc.KSP().create(MPI.COMM_WORLD)
+    ksp.setOperators(s.A)
+    ksp.setType("fgmres")
+    ksp.setTolerances(rtol=1e-12, atol=0.0, max_it=50)
+    precond.attach(ksp, ctx)
+    x = s.x.duplicate()
+    try:
+        with pytest.raises(SolverError, match="mass solve 'test_mpcfail_mass_' did not converge"):
+            solve(ksp, s.b, x, "membrane step (block)")
+        assert ctx.s == pytest.approx((q ** (1 / 3),) * 3)
+        assert len(ctx.H) == 2 and len(ctx.ksp_H) == 2 and ctx._factor == [0, 1, 1]
+    finally:
+        for k in ("mass_ksp_max_it", "mass_ksp_rtol"):
+            opts.delValue("test_mpcfail_" + k)
+        ksp.destroy()
+        x.destroy()
+        step.system.destroy()
