@@ -2,7 +2,8 @@
 FGMRES iterations, seconds and Poisson units against MUMPS, over meshes, Δt and Ca.
 
     .venv/bin/python benchmarks/membrane_pc.py [--dim 2|3] [--h H ...] [--eps EPS ...]
-        [--dt DT ...] [--Ca CA ...] [--degree 1|2] [--rtol R] [--schur product|lumped-lu|lumped-amg|lumped-ilu]
+        [--dt DT ...] [--Ca CA ...] [--degree 1|2] [--rtol R]
+        [--schur product|lumped-lu|lumped-amg|lumped-ilu|twolevel] [--shift none|signed|abs|plus] [--factor-lu]
 
 For every combination: the membrane system (φ, ω, g) of the first step from the
 analytic profile (forms/membrane.py, the default ellipse in 2D; in 3D the small box
@@ -11,6 +12,13 @@ the initial state of femvesicle.initial (the library's default vesicle and compo
 dofs, iterations, V-cycles, seconds of each, the "unit" of issue 12 (one P1 Poisson
 solve, CG + BoomerAMG, rtol 10⁻⁸, on the same mesh in the same process), and
 max |φ_iterative − φ_direct| / max |φ_direct|. A failed FGMRES prints its reason.
+
+Diagnostics of the product's failure at small Ca (docs/implicit.md, "Why the product fails
+at small Ca"): ``--shift`` adds the Allen–Cahn term w f''(φ)/ε² (signed, |f''| or max(f'', 0))
+to the weighted stiffness of H₂, H₃; ``--factor-lu`` solves each factor H_i by MUMPS instead
+of one V-cycle; ``--schur twolevel`` adds to the product a coarse correction on S_L with the
+interface-translation modes (1 − φ²)χ_j, χ_j the indicator of the band's dofs in a square
+(cube) of side ε (serial only).
 """
 from __future__ import annotations
 
@@ -18,6 +26,7 @@ import argparse
 import itertools
 import time
 
+import numpy as np
 import ufl
 from dolfinx import fem
 from mpi4py import MPI
@@ -82,6 +91,96 @@ class LumpedSchurPC(precond.MembranePC):
         self.S_L = self.ksp_S = None
 
 
+class ShiftedPC(precond.MembranePC):
+    """MembranePC with H₂,₃ = M + s (K_w + w g(f''(φ))/ε² M), g = identity ("signed"), |·|
+    ("abs") or max(·, 0) ("plus"): the Allen–Cahn part of the ω and g rows in the factors."""
+
+    def __init__(self, space, fields, phi, trial, test, coefficients, prefix, *, shift: str, eps: float, **kw):
+        super().__init__(space, fields, phi, trial, test, coefficients, prefix, **kw)
+        w = abs(E.mobility(phi)) ** precond.WEIGHT_EXPONENT
+        fpp = E.fsecond(phi)
+        fpp = {"signed": fpp, "abs": abs(fpp), "plus": ufl.max_value(fpp, 0.0)}[shift]
+        self._a_K2 = fem.form(w * (ufl.inner(ufl.grad(trial), ufl.grad(test)) + fpp / eps**2 * trial * test)
+                              * ufl.dx(domain=space.V.mesh))
+
+
+class TwoLevelPC(LumpedSchurPC):
+    """MembranePC's product Ŝ with a coarse correction on S_L (balancing, pre and post):
+    Z = span{(1 − φ²)χ_j}, χ_j the band's φ dofs (1 − φ² > 10⁻²) in the j-th square (cube) of
+    side ε, Z_c = Zᵀ S_L Z by MUMPS. One process (the φ dofs' coordinates are taken locally)."""
+
+    def __init__(self, *args, eps: float, **kw):
+        super().__init__(*args, inner="lu", **kw)
+        self.phi_fn, self.eps, self.coarse_dim = args[2], eps, 0
+        self.Z = self.Zc = None
+
+    def setUp(self, pc):
+        precond.MembranePC.setUp(self, pc)
+        B = self.blocks
+        d = B["M"].getRowSum()
+        d.reciprocal()
+        T = B["10"].copy()
+        T.diagonalScale(L=d)
+        Y = B["21"].matMult(T)
+        Y.axpy(-1.0, B["20"], structure=PETSc.Mat.Structure.DIFFERENT_NONZERO_PATTERN)
+        Y.diagonalScale(L=d)
+        S = B["02"].matMult(Y)
+        S.axpy(1.0, B["00"], structure=PETSc.Mat.Structure.DIFFERENT_NONZERO_PATTERN)
+        for obj in (T, Y, self.S_L, self.Z, self.Zc, self.ksp_S):
+            if obj is not None:
+                obj.destroy()
+        self.S_L = S
+        W = self.space.V
+        V0, dmap = W.sub(0).collapse()
+        dmap = np.asarray(dmap)
+        order = np.argsort(dmap)  # the rows of the φ block: ascending W dofs
+        coords = V0.tabulate_dof_coordinates()[order]
+        w = fem.Function(W)
+        w.sub(0).interpolate(self.phi_fn)
+        weight = 1.0 - w.x.array[dmap[order]] ** 2
+        band = np.nonzero(weight > 1e-2)[0]
+        dim = W.mesh.geometry.dim
+        _, agg = np.unique(np.floor(coords[band, :dim] / self.eps).astype(np.int64), axis=0, return_inverse=True)
+        agg = agg.ravel()
+        self.coarse_dim = int(agg.max()) + 1
+        Z = PETSc.Mat().createAIJ([len(order), self.coarse_dim], nnz=1, comm=S.getComm())
+        for r, j in zip(band, agg):
+            Z.setValue(int(r), int(j), float(weight[r]))
+        Z.assemble()
+        self.Z, self.Zc = Z, S.PtAP(Z)
+        self.ksp_S = precond._inner_ksp(S.getComm(), "coarse_", self.Zc, {"ksp_type": "preonly", "pc_type": "lu",
+                                                                          "pc_factor_mat_solver_type": "mumps"})
+        self.ksp_S.setUp()
+        self._c = [self.Zc.createVecLeft() for _ in range(2)]
+        self._t = [S.createVecLeft() for _ in range(3)]
+
+    def _coarse(self, r, z):
+        self.Z.multTranspose(r, self._c[0])
+        self.ksp_S.solve(self._c[0], self._c[1])
+        self.Z.mult(self._c[1], z)
+
+    def _schur_inverse(self, r, z):
+        t0, t1, t2 = self._t
+        self._coarse(r, t0)
+        for smooth in (True, False):  # product on the residual, then the coarse correction again
+            self.S_L.mult(t0, t1)
+            t1.aypx(-1.0, r)
+            if smooth:
+                precond.MembranePC._schur_inverse(self, t1, t2)
+            else:
+                self._coarse(t1, t2)
+            t0.axpy(1.0, t2)
+        t0.copy(z)
+        self.inner_its += 1
+
+    def destroy(self, pc=None):
+        for obj in (self.Z, self.Zc):
+            if obj is not None:
+                obj.destroy()
+        self.Z = self.Zc = None
+        super().destroy(pc)
+
+
 def config_for(dim: int, h: float, eps: float, dt: float, Ca: float, degree: int):
     if dim == 2:
         mesh = {"dim": 2, "h_membrane": h, "degree": degree}
@@ -103,7 +202,7 @@ def mean_tension(step, st, eps) -> float:
     return num / den
 
 
-def run_case(cfg, dt: float, rtol: float, unit_cache: dict, schur: str = "product"):
+def run_case(cfg, dt: float, rtol: float, unit_cache: dict, schur: str = "product", shift: str = "none"):
     comm = MPI.COMM_WORLD
     mesh, _, ft = mesh_from_config(comm, cfg)
     st = initial_state(mesh, ft, cfg)
@@ -124,7 +223,14 @@ def run_case(cfg, dt: float, rtol: float, unit_cache: dict, schur: str = "produc
     W = step.W
     fields = field_index_sets(W)
     args = (step.space, fields, st.phi, ufl.TrialFunctions(W)[0], ufl.TestFunctions(W)[0], lambda: (p, q), "mpc_")
-    ctx = precond.MembranePC(*args) if schur == "product" else LumpedSchurPC(*args, inner=schur.split("-")[1])
+    if schur == "twolevel":
+        ctx = TwoLevelPC(*args, eps=eps)
+    elif schur != "product":
+        ctx = LumpedSchurPC(*args, inner=schur.split("-")[1])
+    elif shift != "none":
+        ctx = ShiftedPC(*args, shift=shift, eps=eps)
+    else:
+        ctx = precond.MembranePC(*args)
     ksp = PETSc.KSP().create(comm)
     ksp.setOperators(s.A)
     ksp.setType("fgmres")
@@ -148,7 +254,7 @@ def run_case(cfg, dt: float, rtol: float, unit_cache: dict, schur: str = "produc
         unit_cache[key] = poisson_unit(st.mesh)
     unit = unit_cache[key]
     out = dict(dofs=s.A.getSize()[0], its=ksp.getIterationNumber(), reason=reason,
-               vcycles=ctx.vcycles if schur == "product" else ctx.inner_its,
+               vcycles=ctx.vcycles if schur in ("product", "twolevel") else ctx.inner_its,
                t_iter=t_iter, t_direct=t_direct, unit=unit, rel=rel, s=ctx.s)
     for obj in (ksp, x, x_direct, diff):
         obj.destroy()
@@ -166,20 +272,29 @@ def main() -> None:
     ap.add_argument("--Ca", type=float, nargs="+", default=[36.0, 0.01])
     ap.add_argument("--degree", type=int, default=1)
     ap.add_argument("--rtol", type=float, default=1e-10)
-    ap.add_argument("--schur", choices=("product", "lumped-lu", "lumped-amg", "lumped-ilu"), default="product",
+    ap.add_argument("--shift", choices=("none", "signed", "abs", "plus"), default="none",
+                    help="the Allen–Cahn term w f''/ε² in H₂, H₃ (signed, |f''|, max(f'', 0)); product only")
+    ap.add_argument("--factor-lu", action="store_true", help="each factor H_i by MUMPS, not one V-cycle")
+    ap.add_argument("--schur", choices=("product", "lumped-lu", "lumped-amg", "lumped-ilu", "twolevel"),
+                    default="product",
                     help="Ŝ: MembranePC's three-factor product, or the lumped-mass S_L (LumpedSchurPC) "
                     "by LU, GMRES + BoomerAMG or GMRES + ILU(2); the V-cycle column then counts inner iterations")
     a = ap.parse_args()
     quiet_jit_logging()
+    if a.factor_lu:
+        opts = PETSc.Options()
+        opts["mpc_H_pc_type"] = "lu"
+        opts["mpc_H_pc_factor_mat_solver_type"] = "mumps"
     hs = a.h or ([0.05, 0.025] if a.dim == 2 else [0.1, 0.07])
     comm = MPI.COMM_WORLD
     units: dict = {}
     if comm.rank == 0:
-        print(f"{a.dim}D, P{a.degree}, FGMRES rtol {a.rtol:g}, Schur approximation {a.schur}, {comm.size} rank(s)")
+        print(f"{a.dim}D, P{a.degree}, FGMRES rtol {a.rtol:g}, Schur approximation {a.schur}, shift {a.shift}, "
+              f"factors by {'LU' if a.factor_lu else 'one V-cycle'}, {comm.size} rank(s)")
         print(f"{'h':>6} {'eps':>5} {'dt':>7} {'Ca':>6} {'dofs':>8} {'its':>5} {'V-cyc':>6} {'iter s':>7} "
               f"{'units':>6} {'direct s':>8} {'units':>6} {'phi rel diff':>12}  s1, s2, s3")
     for h, eps, dt, Ca in itertools.product(hs, a.eps, a.dt, a.Ca):
-        r = run_case(config_for(a.dim, h, eps, dt, Ca, a.degree), dt, a.rtol, units, a.schur)
+        r = run_case(config_for(a.dim, h, eps, dt, Ca, a.degree), dt, a.rtol, units, a.schur, a.shift)
         if comm.rank == 0:
             its = f"{r['its']}" if r["reason"] > 0 else f"fail({r['reason']})"
             print(f"{h:6.3g} {eps:5.3g} {dt:7.1e} {Ca:6.3g} {r['dofs']:8d} {its:>5} {r['vcycles']:6d} "
