@@ -223,6 +223,8 @@ def run_case(cfg, dt: float, rtol: float, unit_cache: dict, schur: str = "produc
     W = step.W
     fields = field_index_sets(W)
     args = (step.space, fields, st.phi, ufl.TrialFunctions(W)[0], ufl.TestFunctions(W)[0], lambda: (p, q), "mpc_")
+    if schur == "mg":
+        return run_mg(cfg, step, s, x_direct, t_direct, rtol, unit_cache)
     if schur == "twolevel":
         ctx = TwoLevelPC(*args, eps=eps)
     elif schur != "product":
@@ -263,6 +265,48 @@ def run_case(cfg, dt: float, rtol: float, unit_cache: dict, schur: str = "produc
     return out
 
 
+def run_mg(cfg, step, s, x_direct, t_direct, rtol, unit_cache):
+    """The monolithic multigrid (precond.MembraneMG, the options precond.MG) instead of MembranePC."""
+    comm = MPI.COMM_WORLD
+    W = step.W
+    fields = field_index_sets(W)
+    t0 = time.perf_counter()
+    mg = precond.MembraneMG(step.space, ufl.TrialFunctions(W)[0], ufl.TestFunctions(W)[0], "bench_hier_")
+    t_hier = time.perf_counter() - t0
+    opts = PETSc.Options()
+    for k, v in precond.MG.items():
+        if not opts.hasName("bench_mg_" + k):
+            opts.setValue("bench_mg_" + k, v)
+    ksp = PETSc.KSP().create(comm)
+    ksp.setOptionsPrefix("bench_mg_")
+    ksp.setOperators(s.A)
+    ksp.setFromOptions()
+    mg.configure(ksp)
+    ksp.setTolerances(rtol=rtol, atol=1e-14, max_it=300)
+    x = s.A.createVecRight()
+    comm.barrier()
+    t0 = time.perf_counter()
+    ksp.solve(s.b, x)
+    t_iter = time.perf_counter() - t0
+    phi_i, phi_d = x.getSubVector(fields[0]), x_direct.getSubVector(fields[0])
+    diff = phi_i.copy()
+    diff.axpy(-1.0, phi_d)
+    rel = diff.norm(PETSc.NormType.INFINITY) / phi_d.norm(PETSc.NormType.INFINITY)
+    x.restoreSubVector(fields[0], phi_i)
+    x_direct.restoreSubVector(fields[0], phi_d)
+    key = (cfg.mesh.dim, cfg.mesh.h_membrane)
+    if key not in unit_cache:
+        unit_cache[key] = poisson_unit(step.state.mesh)
+    out = dict(dofs=s.A.getSize()[0], its=ksp.getIterationNumber(), reason=ksp.getConvergedReason(),
+               vcycles=ksp.getIterationNumber(), t_iter=t_iter, t_direct=t_direct, unit=unit_cache[key], rel=rel,
+               s=(mg.levels, t_hier, 0.0))
+    for obj in (ksp, x, x_direct, diff):
+        obj.destroy()
+    mg.destroy()
+    step.destroy()
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--dim", type=int, default=2)
@@ -275,10 +319,13 @@ def main() -> None:
     ap.add_argument("--shift", choices=("none", "signed", "abs", "plus"), default="none",
                     help="the Allen–Cahn term w f''/ε² in H₂, H₃ (signed, |f''|, max(f'', 0)); product only")
     ap.add_argument("--factor-lu", action="store_true", help="each factor H_i by MUMPS, not one V-cycle")
-    ap.add_argument("--schur", choices=("product", "lumped-lu", "lumped-amg", "lumped-ilu", "twolevel"),
+    ap.add_argument("--schur", choices=("product", "lumped-lu", "lumped-amg", "lumped-ilu", "twolevel", "mg"),
                     default="product",
                     help="Ŝ: MembranePC's three-factor product, or the lumped-mass S_L (LumpedSchurPC) "
-                    "by LU, GMRES + BoomerAMG or GMRES + ILU(2); the V-cycle column then counts inner iterations")
+                    "by LU, GMRES + BoomerAMG or GMRES + ILU(2) (the V-cycle column then counts inner iterations), "
+                    "twolevel (the product with a coarse correction), or mg: not a Schur method, the monolithic "
+                    "multigrid MembraneMG on the whole (φ, ω, g) system (its V-cycles are the iterations; the last "
+                    "column gives its levels and the hierarchy's set-up time, not in 'iter s')")
     a = ap.parse_args()
     quiet_jit_logging()
     if a.factor_lu:
@@ -300,7 +347,8 @@ def main() -> None:
             print(f"{h:6.3g} {eps:5.3g} {dt:7.1e} {Ca:6.3g} {r['dofs']:8d} {its:>5} {r['vcycles']:6d} "
                   f"{r['t_iter']:7.2f} {r['t_iter'] / r['unit']:6.1f} {r['t_direct']:8.2f} "
                   f"{r['t_direct'] / r['unit']:6.1f} {r['rel']:12.2e}  "
-                  + ", ".join(f"{v:.3g}" for v in r["s"]), flush=True)
+                  + (f"{r['s'][0]} levels, hierarchy {r['s'][1]:.2f} s" if a.schur == "mg"
+                     else ", ".join(f"{v:.3g}" for v in r["s"])), flush=True)
     peak = peak_rss_gb(comm)
     if comm.rank == 0:
         print(f"peak RSS {peak:.2f} GB")

@@ -175,7 +175,9 @@ class SolverConfig:
                         "iterative (GMRES preconditioned by a kept MUMPS LU, refactored when GMRES needs many "
                         "iterations) or block (FGMRES with the O(N) block preconditioner femvesicle.precond."
                         "MembranePC; experimental: converges at Ca = 36, not at Ca = 0.01 on fine meshes, "
-                        "docs/implicit.md)", choices=("direct", "iterative", "block"))
+                        "docs/implicit.md) or mg (FGMRES with the monolithic multigrid femvesicle.precond."
+                        "MembraneMG: mesh-independent iterations at Ca = 0.01 and 36, docs/implicit.md)",
+                        choices=("direct", "iterative", "block", "mg"))
     composition: str = key("direct", "composition step (c, ω_c) of the split scheme and of fixed-membrane runs: "
                            "direct (MUMPS LU every step) or iterative (GMRES preconditioned by the MUMPS LU of an "
                            "earlier step); the implicit coupling has c, ω_c in its own system",

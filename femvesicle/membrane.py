@@ -27,6 +27,7 @@ import dolfinx.fem.petsc  # noqa: F401  (fem.petsc)
 from femvesicle.boundary import Box, ConstrainedSpace, periodic_mpc
 from femvesicle.forms import energy as E
 from femvesicle.forms.membrane import b_expression, membrane_form, mixed_element, quadrature_degree
+from femvesicle.precond import MG, MembraneMG
 from femvesicle.solvers import DIRECT, LinearSystem, Projector, Record, field_index_sets, lagged_lu
 
 log = logging.getLogger("femvesicle")
@@ -40,6 +41,9 @@ ITERATIVE = lagged_lu(rtol=1e-10, atol=1e-14)
 #: residual is dominated by the g rows (|g| ~ 10³), and at 1e-10 φ met the direct solve only to
 #: ~10⁻⁷ (benchmarks/membrane_pc.py); at 1e-12, to 10⁻⁹ (tests/test_precond.py).
 BLOCK = {"ksp_type": "fgmres", "ksp_gmres_restart": 100, "ksp_max_it": 300, "ksp_rtol": 1e-12, "ksp_atol": 1e-14}
+#: cfg.solver.membrane = "mg": FGMRES with femvesicle.precond.MembraneMG (precond.MG), to the
+#: same 1e-12 as "block" for the same reason
+MULTIGRID = {**MG, "ksp_rtol": 1e-12, "ksp_atol": 1e-14}
 
 #: Largest Δt measured energy-stable for the defaults (Ca 36, Cs 27, M_s 2000,
 #: Pe 1000, ε 0.05) from the equilibrium profile, per dimension; above it the
@@ -158,7 +162,9 @@ class MembraneStep:
     GMRES preconditioned by a kept MUMPS LU, refactored when GMRES needs more than
     ``refactor_its`` iterations (ITERATIVE); "block" = FGMRES with the block
     preconditioner femvesicle.precond.MembranePC (BLOCK; inner solvers ``-membrane_block_H_...``,
-    ``-membrane_block_mass_...``). Options ``-membrane_...`` override the KSP of each.
+    ``-membrane_block_mass_...``); "mg" = FGMRES with the monolithic multigrid
+    femvesicle.precond.MembraneMG (MULTIGRID; levels ``-membrane_mg_levels_...``, the scalar
+    hierarchy ``-membrane_hierarchy_...``). Options ``-membrane_...`` override the KSP of each.
 
     Boundary (cfg.physics.boundary): "walls_periodic" makes φ, ω, g periodic
     across the non-wall faces with dolfinx_mpc (``space``: the MPC on each
@@ -194,7 +200,7 @@ class MembraneStep:
         iterative = mode == "iterative"
         self.system = LinearSystem(
             fem.form(a), fem.form(L), self.space, self.prefix,
-            {"iterative": ITERATIVE, "block": BLOCK}.get(mode, DIRECT),
+            {"iterative": ITERATIVE, "block": BLOCK, "mg": MULTIGRID}.get(mode, DIRECT),
             fields=(state.phi, state.omega, state.g), guess="fields" if mode != "direct" else None,
             lag={"max_age": 10**9, "max_its": refactor_its} if iterative else None)
         self.pc = None
@@ -208,6 +214,11 @@ class MembraneStep:
                                  lambda: symbol_coefficients(float(self.dt.value), p, eps, self._mean_tension()),
                                  self.prefix + "block_", qdeg=quadrature_degree(state.degree))
             attach(self.system.ksp, self.pc)
+        self.mg = None
+        if mode == "mg":
+            self.mg = MembraneMG(self.space, ufl.TrialFunctions(self.W)[0], ufl.TestFunctions(self.W)[0],
+                                 self.prefix + "hierarchy_")
+            self.mg.configure(self.system.ksp)
         self.check_dt(cfg.time.first_dt)
 
     def _mean_tension(self) -> float:
@@ -248,6 +259,8 @@ class MembraneStep:
     def destroy(self) -> None:
         self.system.destroy()  # the block PC's context is freed with its KSP
         self._b.destroy()
+        if self.mg is not None:
+            self.mg.destroy()
 
 
 def relax(state, cfg, n_steps: int, dt: float | None = None, callback=None,

@@ -33,6 +33,16 @@ membrane, where S ≈ M: 63 % of the eigenvalues below 0.1. m^{1/4} is the compr
 measured best (docs/implicit.md).
 
 Use it with a flexible Krylov method (FGMRES): the mass solves are inexact CG.
+
+:class:`MembraneMG` — a monolithic multigrid for the same (φ, ω, g) system, robust where the
+product Ŝ is not (small Ca; docs/implicit.md, "Monolithic multigrid"). The hierarchy is
+smoothed aggregation (GAMG) of the scalar operator K + M on the φ space; each of its
+prolongations P acts on the three fields alike (P ⊗ I₃, the coarse dofs interlaced
+node by node), the coarse operators are Galerkin (Pᵀ J P, rebuilt with J), and every level
+is smoothed by two GMRES iterations with ILU(0) (block Jacobi + ILU(0) across processes),
+which couples the three fields of a node as the vertex-block smoothers of the
+finite-difference multigrid of the paper's authors do. The coarsest level is solved by
+MUMPS. `solver.membrane = "mg"` selects it in Step 1.
 `solver.membrane = "block"` selects it in Step 1 (femvesicle/membrane.py), as an experimental
 choice: at Ca = 0.01 it does not reach 10⁻¹⁰ in 300 iterations on the finer meshes, and it
 is not used in the coupled step yet (docs/implicit.md).
@@ -41,6 +51,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import ufl
 from dolfinx import fem
 from petsc4py import PETSc
@@ -258,3 +269,113 @@ def attach(ksp: PETSc.KSP, ctx) -> None:
     pc.setPythonContext(ctx)
 
 
+
+
+#: the membrane multigrid (MembraneMG) under FGMRES: options of the KSP's prefix
+MG = {"ksp_type": "fgmres", "ksp_gmres_restart": 100, "ksp_max_it": 300, "pc_type": "mg",
+      "pc_mg_galerkin": "both", "mg_levels_ksp_type": "gmres", "mg_levels_ksp_max_it": 2,
+      "mg_levels_pc_type": "bjacobi", "mg_levels_sub_pc_type": "ilu",
+      # RCM keeps a node's three fields close in the ILU (the natural mixed-space order, cell
+      # by cell, took 136 iterations / none in 300 where RCM takes 35 / 40: 2D h = ε/2, Ca = 0.01)
+      "mg_levels_sub_pc_factor_mat_ordering_type": "rcm",
+      "mg_coarse_ksp_type": "preonly", "mg_coarse_pc_type": "lu", "mg_coarse_pc_factor_mat_solver_type": "mumps"}
+#: the scalar hierarchy (GAMG on K + M): aggregation threshold and the coarsest size
+HIERARCHY = {"pc_gamg_threshold": 0.02, "pc_gamg_agg_nsmooths": 1, "pc_gamg_coarse_eq_limit": 200}
+
+
+def _expand(Pl: PETSc.Mat, nodes, kinds, nf: int, rsizes, csizes, comm) -> PETSc.Mat:
+    """The prolongation of nf fields: row r is the local row nodes[r] of the scalar Pl with
+    its columns c → nf c + kinds[r] (the coarse dofs interlaced node by node)."""
+    ip, jp, vp = Pl.getValuesCSR()
+    lens = np.diff(ip)[nodes]
+    indptr = np.concatenate([[0], np.cumsum(lens)]).astype(PETSc.IntType)
+    idx = np.repeat(ip[nodes] - indptr[:-1], lens) + np.arange(indptr[-1])
+    cols = (nf * jp[idx] + np.repeat(kinds, lens)).astype(PETSc.IntType)
+    return PETSc.Mat().createAIJ((rsizes, csizes), csr=(indptr, cols, vp[idx]), comm=comm)
+
+
+class MembraneMG:
+    """The interpolations of a monolithic multigrid for a system whose fields share one
+    element (φ, ω, g of Step 1; module docstring).
+
+    Args:
+        space: the ConstrainedSpace the system is assembled on (its layout, MPC or not).
+        trial, test: the first field's components of a trial and a test function of
+            ``space.V``; the scalar operator K + M of the hierarchy is assembled with them.
+        prefix: options prefix of the hierarchy's GAMG (``<prefix>``, defaults HIERARCHY).
+
+    ``configure(ksp)`` makes ``ksp``'s PC a PCMG on these interpolations (the level
+    smoothers and the coarse solve come from the KSP's options, MG). The hierarchy depends
+    on the mesh only: it is built once.
+    """
+
+    def __init__(self, space, trial, test, prefix: str):
+        from femvesicle.solvers import field_index_sets
+
+        W = space.V
+        comm = W.mesh.comm
+        nf = W.num_sub_spaces
+        fields = field_index_sets(W)
+        imap = W.dofmap.index_map
+        n_own, w0 = imap.size_local, imap.local_range[0]
+        maps = [np.asarray(W.sub(k).collapse()[1], dtype=np.int64) for k in range(nf)]
+        if len({len(m) for m in maps}) != 1:
+            raise ValueError("MembraneMG: the fields of the system do not share one element")
+        big = space.matrix(fem.form((ufl.inner(ufl.grad(trial), ufl.grad(test)) + trial * test) * ufl.dx))
+        scalar = big.createSubMatrix(fields[0], fields[0])
+        big.destroy()
+        o = PETSc.Options()
+        for k, v in HIERARCHY.items():
+            if not o.hasName(prefix + k):
+                o.setValue(prefix + k, v)
+        pc = PETSc.PC().create(comm)
+        pc.setOptionsPrefix(prefix)
+        pc.setType(PETSc.PC.Type.GAMG)
+        pc.setOperators(scalar)
+        pc.setFromOptions()
+        pc.setUp()
+        self.levels = pc.getMGLevels()
+        coarse = [pc.getMGInterpolation(level) for level in range(1, self.levels)]
+        # the W row of field k at the node of owned position p of field 0 (fields[0] order)
+        phi_sorted = fields[0].getIndices() - w0  # local W indices of the owned φ dofs, ascending
+        own = np.nonzero(maps[0] < n_own)[0]  # owned nodes (collapsed-space dofs)
+        pos = np.searchsorted(phi_sorted, maps[0][own])
+        rows = np.empty((nf, len(own)), dtype=np.int64)
+        for k in range(nf):
+            if np.any(maps[k][own] >= n_own):
+                raise ValueError("MembraneMG: a node's fields are owned by different processes")
+            rows[k] = maps[k][own]
+        # the W rows of the finest level: node (position in fields[0]) and field of each
+        node_of_row = np.full(n_own, -1, dtype=np.int64)
+        field_of_row = np.zeros(n_own, dtype=np.int64)
+        for k in range(nf):
+            node_of_row[rows[k]] = pos
+            field_of_row[rows[k]] = k
+        if np.any(node_of_row < 0):
+            raise ValueError("MembraneMG: the system has dofs outside its fields' nodes")
+        self.P = []
+        for level, Pl in enumerate(coarse):
+            (m_loc, _), (c_loc, C) = Pl.getSizes()
+            if level == len(coarse) - 1:  # the finest: W's layout
+                nodes, kinds, rsizes = node_of_row, field_of_row, (n_own, imap.size_global)
+            else:  # coarse to coarse, interlaced on both sides
+                nodes = np.repeat(np.arange(m_loc, dtype=np.int64), nf)
+                kinds = np.tile(np.arange(nf, dtype=np.int64), m_loc)
+                rsizes = (nf * m_loc, nf * Pl.getSizes()[0][1])
+            self.P.append(_expand(Pl, nodes, kinds, nf, rsizes, (nf * c_loc, nf * C), comm))
+        pc.destroy()
+        scalar.destroy()
+
+    def configure(self, ksp: PETSc.KSP) -> None:
+        """Make ``ksp``'s PC the multigrid on these interpolations (levels from the KSP's options)."""
+        pc = ksp.getPC()
+        pc.setType(PETSc.PC.Type.MG)
+        pc.setMGLevels(self.levels)
+        for level, P in enumerate(self.P, start=1):
+            pc.setMGInterpolation(level, P)
+        ksp.setFromOptions()
+
+    def destroy(self) -> None:
+        for P in self.P:
+            P.destroy()
+        self.P = []

@@ -154,3 +154,44 @@ def test_failed_mass_solve_is_a_solver_error_and_equal_factors_are_built_once():
         ksp.destroy()
         x.destroy()
         step.system.destroy()
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("boundary", ["box_shear", "walls_periodic"])
+@pytest.mark.parametrize("Ca", [36.0, 0.01])
+def test_membrane_mg_step_matches_direct(boundary, Ca):
+    """solver.membrane = "mg" (FGMRES + MembraneMG) gives MUMPS's φ to 1e-8 (relative to max |φ|),
+    with and without the periodic constraints, at Ca = 36 and at Ca = 0.01, where MembranePC
+    fails on fine meshes; few iterations (measured: 3 at Ca = 36 and 23–26 at 0.01 on one
+    process, 8–9 and 26–28 on two, where the ILU is per process)."""
+    from femvesicle.membrane import MembraneStep as Step
+    over = ["mesh.h_membrane=0.1", "mesh.h_bulk=0.25", "interface.eps_phi=0.1", "interface.eps_c=0.1",
+            "physics.flow='shear'", f"physics.boundary='{boundary}'", "time.dt=0.01", f"physics.Ca={Ca}"]
+    cfg = config.load(overrides=over)
+    mesh, _, ft = mesh_from_config(MPI.COMM_WORLD, cfg)
+    phis = []
+    for mode in ("direct", "mg"):
+        cfg_m = config.load(overrides=over + [f"solver.membrane='{mode}'"])
+        st = initial_state(mesh, ft, cfg_m)
+        step = Step(st, cfg_m)
+        rec = step.advance(0.01)
+        if mode == "mg":
+            assert step.mg.levels >= 2
+            assert 0 < rec.iterations <= (15 if Ca > 1 else 50), rec.iterations
+        phis.append(st.phi.x.array.copy())
+        step.destroy()
+    n = st.phi.function_space.dofmap.index_map.size_local
+    diff = MPI.COMM_WORLD.allreduce(np.abs(phis[1][:n] - phis[0][:n]).max(), op=MPI.MAX)
+    scale = MPI.COMM_WORLD.allreduce(np.abs(phis[0][:n]).max(), op=MPI.MAX)
+    assert diff <= 1e-8 * scale, diff / scale
+
+
+def test_membrane_mg_refuses_mixed_elements():
+    """MembraneMG needs one element for every field: a P2 × P1 space is refused by name."""
+    from dolfinx import fem as dfem, mesh as dmesh
+    from femvesicle.boundary import ConstrainedSpace
+    msh = dmesh.create_unit_square(MPI.COMM_WORLD, 4, 4)
+    el = ufl.MixedElement([ufl.FiniteElement("P", msh.ufl_cell(), 2), ufl.FiniteElement("P", msh.ufl_cell(), 1)])
+    W = dfem.FunctionSpace(msh, el)
+    with pytest.raises(ValueError, match="do not share one element"):
+        precond.MembraneMG(ConstrainedSpace(W), ufl.TrialFunctions(W)[0], ufl.TestFunctions(W)[0], "test_mgmix_")
