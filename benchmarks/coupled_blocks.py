@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/coupled_blocks.py [--dim 2|3] [--h H] [--eps EPS] [--dt DT]
         [--Ca CA] [--order membrane|flow] [--flow lu|schur-amg|pencil [--u-amg] [--inner-rtol R]]
-        [--membrane lu|mpc [--membrane-rtol R]]
+        [--membrane lu|mpc|split-lu|mg [--membrane-rtol R]]
         [--direct] [--opts "k=v ..."]
 
 Assembles the Jacobian of the first Newton iteration (from the initial state) on
@@ -19,6 +19,8 @@ inner FGMRES on the flow group to R instead of one application).
 ``--membrane mpc``: the membrane group as a multiplicative fieldsplit, (φ, ω, g) by
 femvesicle.precond.MembranePC and (c, ω_c, b̃) by LU (``--membrane-rtol R``: an inner FGMRES
 on (φ, ω, g) to R).
+``--membrane mg``: the whole membrane group by the monolithic multigrid
+femvesicle.precond.MembraneMG (one V-cycle, or ``--membrane-rtol R``: an inner FGMRES to R).
 ``--direct``: a MUMPS LU of the whole system instead. Prints the outer
 iterations, seconds and the true relative residual. Serial.
 """
@@ -83,7 +85,7 @@ def main() -> None:
                     "the flow group to this tolerance (default: one application)")
     ap.add_argument("--u-amg", action="store_true", help="--flow pencil: A by one BoomerAMG V-cycle "
                     "(strong threshold 0.5) instead of LU")
-    ap.add_argument("--membrane", choices=("lu", "mpc", "split-lu"), default="lu",
+    ap.add_argument("--membrane", choices=("lu", "mpc", "split-lu", "mg"), default="lu",
                     help="the membrane group by LU, or (mpc) as a multiplicative fieldsplit: (φ, ω, g) by "
                     "femvesicle.precond.MembranePC, (c, ω_c, b̃) by LU; split-lu: the split of "
                     "--membrane-groups with LU blocks")
@@ -146,6 +148,9 @@ def main() -> None:
             if g == "flow" and a.flow == "pencil":
                 pencil_flow(sub, A, step, cfg, indices, IS, a.u_amg, comm, a.inner_rtol)
                 continue
+            if g == "membrane" and a.membrane == "mg":
+                mg_membrane(sub, step, a.membrane_rtol)
+                continue
             if g == "membrane" and a.membrane == "mpc":
                 mpc_membrane(sub, step, cfg, iss, indices, IS, a.dt, a.membrane_rtol, a.symmetric)
                 continue
@@ -186,6 +191,29 @@ def main() -> None:
     label = "direct (MUMPS)" if a.direct else f"{a.order} first, flow {a.flow}"
     print(f"{label}: reason {ksp.getConvergedReason()}, {ksp.getIterationNumber()} iterations, "
           f"{time.perf_counter() - t0:.1f} s, relative residual {r.norm() / b.norm():.2e}")
+
+
+def mg_membrane(sub, step, inner_rtol=None) -> None:
+    """The whole membrane group (φ, ω, g, c, ω_c, b̃) by the monolithic multigrid
+    femvesicle.precond.MembraneMG (one V-cycle, or an inner FGMRES to ``inner_rtol``)."""
+    import ufl
+
+    from femvesicle import precond
+
+    opts = PETSc.Options()
+    pre = "fieldsplit_membrane_"
+    for k, v in precond.MG.items():
+        if not opts.hasName(pre + k):
+            opts.setValue(pre + k, v)
+    opts[pre + "ksp_type"] = "preonly" if inner_rtol is None else "fgmres"
+    if inner_rtol is not None:
+        opts[pre + "ksp_rtol"] = inner_rtol
+    i = FIELDS.index("phi")
+    mg = precond.MembraneMG(step.space, ufl.TrialFunctions(step.W)[i], ufl.TestFunctions(step.W)[i],
+                            "cb_hierarchy_", subs=[FIELDS.index(f) for f in MEMBRANE])
+    sub.setFromOptions()
+    mg.configure(sub)
+    print(f"membrane group: MembraneMG, {mg.levels} levels")
 
 
 def mpc_membrane(sub, step, cfg, iss, indices, IS, dt, inner_rtol=None, symmetric=False) -> None:

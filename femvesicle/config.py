@@ -171,13 +171,14 @@ class OutputConfig:
 class SolverConfig:
     """Linear solvers and variants of the split steps. PETSc options with the step's prefix (`-membrane_ksp_type
     gmres`, `-composition_pc_type ...`) override the defaults, on the command line or in `PETSC_OPTIONS`."""
-    membrane: str = key("direct", "membrane step (φ, ω, g) of the split scheme: direct (MUMPS LU every step), "
+    membrane: str | None = key(None, "membrane step (φ, ω, g) of the split scheme: direct (MUMPS LU every step), "
                         "iterative (GMRES preconditioned by a kept MUMPS LU, refactored when GMRES needs many "
                         "iterations) or block (FGMRES with the O(N) block preconditioner femvesicle.precond."
                         "MembranePC; experimental: converges at Ca = 36, not at Ca = 0.01 on fine meshes, "
                         "docs/implicit.md) or mg (FGMRES with the monolithic multigrid femvesicle.precond."
-                        "MembraneMG: mesh-independent iterations at Ca = 0.01 and 36, docs/implicit.md)",
-                        choices=("direct", "iterative", "block", "mg"))
+                        "MembraneMG: mesh-independent iterations at Ca = 0.01 and 36, 26–36× faster than "
+                        "MUMPS on a 109k-dof 3D mesh, docs/implicit.md)",
+                        choices=("direct", "iterative", "block", "mg"), default_doc="direct (2D) / mg (3D)")
     composition: str = key("direct", "composition step (c, ω_c) of the split scheme and of fixed-membrane runs: "
                            "direct (MUMPS LU every step) or iterative (GMRES preconditioned by the MUMPS LU of an "
                            "earlier step); the implicit coupling has c, ω_c in its own system",
@@ -339,7 +340,13 @@ def _resolve(cfg: Config) -> Config:
         v = dataclasses.replace(v, axes=(1.0, 0.7, 0.7)[:dim])
     if v.center is None:
         v = dataclasses.replace(v, center=(0.0,) * dim)
-    out = dataclasses.replace(cfg, mesh=m, vesicle=v)
+    sv = cfg.solver
+    if sv.membrane is None:
+        # MUMPS is as fast in 2D; in 3D the multigrid is 26–36× faster (docs/implicit.md)
+        sv = dataclasses.replace(sv, membrane="direct" if dim == 2 else "mg")
+        if dim == 3:
+            notes.append('solver.membrane = "mg" (3D default)')
+    out = dataclasses.replace(cfg, mesh=m, vesicle=v, solver=sv)
     object.__setattr__(out, "_notes", tuple(notes))  # not a field: not in the TOML, not compared
     return out
 

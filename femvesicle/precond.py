@@ -278,6 +278,9 @@ MG = {"ksp_type": "fgmres", "ksp_gmres_restart": 100, "ksp_max_it": 300, "pc_typ
       # RCM keeps a node's three fields close in the ILU (the natural mixed-space order, cell
       # by cell, took 136 iterations / none in 300 where RCM takes 35 / 40: 2D h = ε/2, Ca = 0.01)
       "mg_levels_sub_pc_factor_mat_ordering_type": "rcm",
+      # the composition rows of the coupled step's group have zero diagonals off the membrane
+      # (bare ζ in the c time derivative and the ω_c mass): shift those pivots, not fail
+      "mg_levels_sub_pc_factor_shift_type": "nonzero",
       "mg_coarse_ksp_type": "preonly", "mg_coarse_pc_type": "lu", "mg_coarse_pc_factor_mat_solver_type": "mumps"}
 #: the scalar hierarchy (GAMG on K + M): aggregation threshold and the coarsest size
 HIERARCHY = {"pc_gamg_threshold": 0.02, "pc_gamg_agg_nsmooths": 1, "pc_gamg_coarse_eq_limit": 200}
@@ -296,33 +299,39 @@ def _expand(Pl: PETSc.Mat, nodes, kinds, nf: int, rsizes, csizes, comm) -> PETSc
 
 class MembraneMG:
     """The interpolations of a monolithic multigrid for a system whose fields share one
-    element (φ, ω, g of Step 1; module docstring).
+    element (φ, ω, g of Step 1; module docstring), or for a group of such fields of a larger
+    system (the (φ, ω, g, c, ω_c, b̃) group of the coupled step, under a fieldsplit).
 
     Args:
         space: the ConstrainedSpace the system is assembled on (its layout, MPC or not).
         trial, test: the first field's components of a trial and a test function of
             ``space.V``; the scalar operator K + M of the hierarchy is assembled with them.
         prefix: options prefix of the hierarchy's GAMG (``<prefix>``, defaults HIERARCHY).
+        subs: the sub-spaces of ``space.V`` the multigrid acts on (default all), first the one
+            of ``trial``. Its rows are their owned dofs in ascending global order (the layout of
+            a fieldsplit IS made of the sorted union of solvers.field_index_sets).
 
     ``configure(ksp)`` makes ``ksp``'s PC a PCMG on these interpolations (the level
     smoothers and the coarse solve come from the KSP's options, MG). The hierarchy depends
     on the mesh only: it is built once.
     """
 
-    def __init__(self, space, trial, test, prefix: str):
+    def __init__(self, space, trial, test, prefix: str, subs=None):
         from femvesicle.solvers import field_index_sets
 
         W = space.V
         comm = W.mesh.comm
-        nf = W.num_sub_spaces
+        subs = list(range(W.num_sub_spaces)) if subs is None else list(subs)
+        nf = len(subs)
+        if len({str(W.sub(k).ufl_element()) for k in subs}) != 1:
+            raise ValueError("MembraneMG: the fields of the system do not share one element")
         fields = field_index_sets(W)
         imap = W.dofmap.index_map
         n_own, w0 = imap.size_local, imap.local_range[0]
-        maps = [np.asarray(W.sub(k).collapse()[1], dtype=np.int64) for k in range(nf)]
-        if len({len(m) for m in maps}) != 1:
-            raise ValueError("MembraneMG: the fields of the system do not share one element")
+        maps = [np.asarray(W.sub(k).collapse()[1], dtype=np.int64) for k in subs]
+        first = fields[subs[0]]
         big = space.matrix(fem.form((ufl.inner(ufl.grad(trial), ufl.grad(test)) + trial * test) * ufl.dx))
-        scalar = big.createSubMatrix(fields[0], fields[0])
+        scalar = big.createSubMatrix(first, first)
         big.destroy()
         o = PETSc.Options()
         for k, v in HIERARCHY.items():
@@ -336,28 +345,29 @@ class MembraneMG:
         pc.setUp()
         self.levels = pc.getMGLevels()
         coarse = [pc.getMGInterpolation(level) for level in range(1, self.levels)]
-        # the W row of field k at the node of owned position p of field 0 (fields[0] order)
-        phi_sorted = fields[0].getIndices() - w0  # local W indices of the owned φ dofs, ascending
+        # the rows: the group's owned dofs (local W indices), ascending; each one's node (its
+        # position among the first field's owned dofs: the scalar operator's local row) and field
+        group = np.sort(np.concatenate([fields[k].getIndices() for k in subs]) - w0)
+        first_sorted = first.getIndices() - w0
         own = np.nonzero(maps[0] < n_own)[0]  # owned nodes (collapsed-space dofs)
-        pos = np.searchsorted(phi_sorted, maps[0][own])
-        rows = np.empty((nf, len(own)), dtype=np.int64)
+        pos = np.searchsorted(first_sorted, maps[0][own])
+        n_rows = len(group)
+        node_of_row = np.full(n_rows, -1, dtype=np.int64)
+        field_of_row = np.zeros(n_rows, dtype=np.int64)
         for k in range(nf):
             if np.any(maps[k][own] >= n_own):
                 raise ValueError("MembraneMG: a node's fields are owned by different processes")
-            rows[k] = maps[k][own]
-        # the W rows of the finest level: node (position in fields[0]) and field of each
-        node_of_row = np.full(n_own, -1, dtype=np.int64)
-        field_of_row = np.zeros(n_own, dtype=np.int64)
-        for k in range(nf):
-            node_of_row[rows[k]] = pos
-            field_of_row[rows[k]] = k
+            r = np.searchsorted(group, maps[k][own])
+            node_of_row[r] = pos
+            field_of_row[r] = k
         if np.any(node_of_row < 0):
             raise ValueError("MembraneMG: the system has dofs outside its fields' nodes")
+        n_global = comm.allreduce(n_rows)
         self.P = []
         for level, Pl in enumerate(coarse):
             (m_loc, _), (c_loc, C) = Pl.getSizes()
-            if level == len(coarse) - 1:  # the finest: W's layout
-                nodes, kinds, rsizes = node_of_row, field_of_row, (n_own, imap.size_global)
+            if level == len(coarse) - 1:  # the finest: the system's (group's) layout
+                nodes, kinds, rsizes = node_of_row, field_of_row, (n_rows, n_global)
             else:  # coarse to coarse, interlaced on both sides
                 nodes = np.repeat(np.arange(m_loc, dtype=np.int64), nf)
                 kinds = np.tile(np.arange(nf, dtype=np.int64), m_loc)
