@@ -1072,6 +1072,10 @@ class _Running:
     lock: Any
 
 
+#: the lock file (in LOGS) that serializes sweep.csv's writers across processes
+CSV_LOCK = "sweep.csv.lock"
+
+
 def _lock(path: Path):
     """An exclusive lock on ``path`` (the open file) or None when another process holds it."""
     fh = open(path, "a")
@@ -1158,10 +1162,19 @@ class SweepRunner:
         return r
 
     def write_csv(self, names: set[str] | None = None) -> None:
-        for pl in self.sweep_plans():
-            if names is None or pl.point.name in names or pl.point.name not in self.rows:
-                self.rows[pl.point.name] = self.row(pl.point)
-        write_csv(self.out / "sweep.csv", self.sweep.keys, [self.rows[p.name] for p in self.sweep.points])
+        """Recompute the rows of ``names`` (all: None) and of every point this runner does not
+        run, from the folders, and write sweep.csv, under CSV_LOCK: two ``--point`` runs on one
+        sweep folder (one batch job each) would otherwise interleave, and the last writer could
+        record a point the other has just finished as still running."""
+        lock = self.logs / CSV_LOCK
+        lock.parent.mkdir(parents=True, exist_ok=True)
+        with open(lock, "a") as fh:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX)  # blocks: a write takes milliseconds
+            for pl in self.sweep_plans():
+                # not pl.action: a point another process may run, read afresh every time
+                if names is None or pl.point.name in names or pl.point.name not in self.rows or not pl.action:
+                    self.rows[pl.point.name] = self.row(pl.point)
+            write_csv(self.out / "sweep.csv", self.sweep.keys, [self.rows[p.name] for p in self.sweep.points])
 
     def sweep_plans(self):
         mine = {pl.point.name: pl for pl in self.plans}

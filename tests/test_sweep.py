@@ -5,6 +5,8 @@ shear runs killed with SIGKILL mid-run and rerun, and one point under mpirun.
 
 The subprocess tests are serial (not marked ``mpi``): the sweep starts its own processes."""
 import csv
+import fcntl
+import io
 import json
 import os
 import re
@@ -202,6 +204,44 @@ def test_plan_of_existing_run_folders(tmp_path, capsys):
     err = capsys.readouterr().err
     assert f"point {p1.name}: physics.Cn: 0.3 (folder) -> 0.2 (sweep)" in err, err
     assert "1 point(s)" in err and sorted(os.listdir(out / "logs")) == logs_before
+
+
+def test_two_point_runners_keep_sweep_csv_current(tmp_path):
+    """Two ``--point`` runs share one sweep folder (a batch job each). A runner reads the
+    points it does not run afresh at every write, so one that writes after the other's point
+    has finished records it as done (it kept its first reading before); and the write waits
+    for the lock the other holds, so two writers cannot interleave."""
+    import threading
+
+    swp = sw.load_sweep(write(tmp_path / "s.toml", SWEEP_2X2))
+    out = tmp_path / "out"
+    out.mkdir()
+    p0, p1 = swp.points[:2]
+    a = sw.SweepRunner(swp, out, [sw.plan_point(out, p0)], stream=io.StringIO())
+    a.write_csv({p0.name})
+    rows = {r["name"]: r for r in csv.DictReader(open(out / "sweep.csv"))}
+    assert rows[p1.name]["status"] == "pending"
+    # the other job finishes p1 (its folder complete)
+    d1 = out / p1.name
+    d1.mkdir()
+    (d1 / "config.toml").write_text(p1.config_toml)
+    (d1 / "diagnostics.csv").write_text("t,theta_deg,E_total\n" + "".join(f"{t},1.0,2.0\n" for t in (0.0, 0.03)))
+    (d1 / "run.log").write_text("2026-01-01 00:00:00,250 INFO femvesicle run: mode coupled\n"
+                                "2026-01-01 00:00:07,250 INFO done: 2\n")
+    assert sw.run_finished(d1, p1.t_end)
+    # ... while it holds the lock: a's write waits for it
+    fh = open(out / sw.LOGS / sw.CSV_LOCK, "a")
+    fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+    t = threading.Thread(target=a.write_csv, args=({p0.name},))
+    t.start()
+    t.join(0.5)
+    assert t.is_alive(), "write_csv did not wait for the lock"
+    fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+    fh.close()
+    t.join(10)
+    assert not t.is_alive()
+    rows = {r["name"]: r for r in csv.DictReader(open(out / "sweep.csv"))}
+    assert rows[p1.name]["status"] == "done" and rows[p0.name]["status"] == "pending"
 
 
 def test_example_sweep_files_load():
