@@ -176,9 +176,10 @@ class SolverConfig:
                         "iterations) or block (FGMRES with the O(N) block preconditioner femvesicle.precond."
                         "MembranePC; experimental: converges at Ca = 36, not at Ca = 0.01 on fine meshes, "
                         "docs/implicit.md) or mg (FGMRES with the monolithic multigrid femvesicle.precond."
-                        "MembraneMG: mesh-independent iterations at Ca = 0.01 and 36, 26–36× faster than "
-                        "MUMPS on a 109k-dof 3D mesh, docs/implicit.md)",
-                        choices=("direct", "iterative", "block", "mg"), default_doc="direct (2D) / mg (3D)")
+                        "MembraneMG: mesh-independent iterations at Ca = 0.01 and 36 with P1, 26–36× faster "
+                        "than MUMPS on a 109k-dof 3D mesh; with P2 it converges on coarse meshes only, "
+                        "docs/implicit.md)",
+                        choices=("direct", "iterative", "block", "mg"), default_doc="mg (3D, P1) / direct")
     composition: str = key("direct", "composition step (c, ω_c) of the split scheme and of fixed-membrane runs: "
                            "direct (MUMPS LU every step) or iterative (GMRES preconditioned by the MUMPS LU of an "
                            "earlier step); the implicit coupling has c, ω_c in its own system",
@@ -342,10 +343,12 @@ def _resolve(cfg: Config) -> Config:
         v = dataclasses.replace(v, center=(0.0,) * dim)
     sv = cfg.solver
     if sv.membrane is None:
-        # MUMPS is as fast in 2D; in 3D the multigrid is 26–36× faster (docs/implicit.md)
-        sv = dataclasses.replace(sv, membrane="direct" if dim == 2 else "mg")
-        if dim == 3:
-            notes.append('solver.membrane = "mg" (3D default)')
+        # MUMPS is as fast in 2D; in 3D the multigrid is 26–36× faster with P1, but it does not
+        # converge with P2 on fine meshes (docs/implicit.md)
+        mg = dim == 3 and m.degree == 1
+        sv = dataclasses.replace(sv, membrane="mg" if mg else "direct")
+        if mg:
+            notes.append('solver.membrane = "mg" (3D P1 default)')
     out = dataclasses.replace(cfg, mesh=m, vesicle=v, solver=sv)
     object.__setattr__(out, "_notes", tuple(notes))  # not a field: not in the TOML, not compared
     return out

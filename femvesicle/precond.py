@@ -286,11 +286,14 @@ MG = {"ksp_type": "fgmres", "ksp_gmres_restart": 100, "ksp_max_it": 300, "pc_typ
 HIERARCHY = {"pc_gamg_threshold": 0.02, "pc_gamg_agg_nsmooths": 1, "pc_gamg_coarse_eq_limit": 200}
 
 
-def _expand(Pl: PETSc.Mat, nodes, kinds, nf: int, rsizes, csizes, comm) -> PETSc.Mat:
+def _expand(Pl: PETSc.Mat, nodes, kinds, nf: int, rsizes, csizes, comm, drop=None) -> PETSc.Mat:
     """The prolongation of nf fields: row r is the local row nodes[r] of the scalar Pl with
-    its columns c → nf c + kinds[r] (the coarse dofs interlaced node by node)."""
+    its columns c → nf c + kinds[r] (the coarse dofs interlaced node by node); rows where
+    ``drop`` is True are empty."""
     ip, jp, vp = Pl.getValuesCSR()
     lens = np.diff(ip)[nodes]
+    if drop is not None:
+        lens = np.where(drop, 0, lens)
     indptr = np.concatenate([[0], np.cumsum(lens)]).astype(PETSc.IntType)
     idx = np.repeat(ip[nodes] - indptr[:-1], lens) + np.arange(indptr[-1])
     cols = (nf * jp[idx] + np.repeat(kinds, lens)).astype(PETSc.IntType)
@@ -325,14 +328,32 @@ class MembraneMG:
         nf = len(subs)
         if len({str(W.sub(k).ufl_element()) for k in subs}) != 1:
             raise ValueError("MembraneMG: the fields of the system do not share one element")
+        self.degree = W.sub(subs[0]).ufl_element().degree()
         fields = field_index_sets(W)
         imap = W.dofmap.index_map
         n_own, w0 = imap.size_local, imap.local_range[0]
-        maps = [np.asarray(W.sub(k).collapse()[1], dtype=np.int64) for k in subs]
+        collapsed = [W.sub(k).collapse() for k in subs]
+        maps = [np.asarray(m, dtype=np.int64) for _, m in collapsed]
         first = fields[subs[0]]
-        big = space.matrix(fem.form((ufl.inner(ufl.grad(trial), ufl.grad(test)) + trial * test) * ufl.dx))
-        scalar = big.createSubMatrix(first, first)
-        big.destroy()
+        if self.degree == 1:
+            # the hierarchy's scalar operator on the first field, in the system's layout (MPC
+            # slaves: identity rows, isolated in the aggregation)
+            big = space.matrix(fem.form((ufl.inner(ufl.grad(trial), ufl.grad(test)) + trial * test) * ufl.dx))
+            scalar = big.createSubMatrix(first, first)
+            big.destroy()
+            top = None
+        else:
+            # p-multigrid first: Pk → P1 by interpolation (exact for P1), then the P1 hierarchy
+            V1 = fem.FunctionSpace(W.mesh, ("P", 1))
+            u1, v1 = ufl.TrialFunction(V1), ufl.TestFunction(V1)
+            import dolfinx.fem.petsc  # noqa: F401
+
+            scalar = fem.petsc.assemble_matrix(fem.form((ufl.inner(ufl.grad(u1), ufl.grad(v1)) + u1 * v1) * ufl.dx))
+            scalar.assemble()
+            import dolfinx.cpp.fem.petsc as cpp_petsc
+
+            top = cpp_petsc.interpolation_matrix(V1._cpp_object, collapsed[0][0]._cpp_object)
+            top.assemble()
         o = PETSc.Options()
         for k, v in HIERARCHY.items():
             if not o.hasName(prefix + k):
@@ -343,14 +364,18 @@ class MembraneMG:
         pc.setOperators(scalar)
         pc.setFromOptions()
         pc.setUp()
-        self.levels = pc.getMGLevels()
-        coarse = [pc.getMGInterpolation(level) for level in range(1, self.levels)]
-        # the rows: the group's owned dofs (local W indices), ascending; each one's node (its
-        # position among the first field's owned dofs: the scalar operator's local row) and field
+        coarse = [pc.getMGInterpolation(level) for level in range(1, pc.getMGLevels())]
+        if top is not None:
+            coarse.append(top)
+        self.levels = len(coarse) + 1
+        # the rows: the group's owned dofs (local W indices), ascending; each one's node (the
+        # finest interpolation's local row) and field
         group = np.sort(np.concatenate([fields[k].getIndices() for k in subs]) - w0)
-        first_sorted = first.getIndices() - w0
         own = np.nonzero(maps[0] < n_own)[0]  # owned nodes (collapsed-space dofs)
-        pos = np.searchsorted(first_sorted, maps[0][own])
+        if top is None:  # the node: the position among the first field's owned dofs
+            pos = np.searchsorted(first.getIndices() - w0, maps[0][own])
+        else:  # the node: the collapsed space's local dof (the interpolation's local row)
+            pos = own
         n_rows = len(group)
         node_of_row = np.full(n_rows, -1, dtype=np.int64)
         field_of_row = np.zeros(n_rows, dtype=np.int64)
@@ -362,23 +387,32 @@ class MembraneMG:
             field_of_row[r] = k
         if np.any(node_of_row < 0):
             raise ValueError("MembraneMG: the system has dofs outside its fields' nodes")
+        # MPC slaves (identity rows of the system) get no coarse part
+        slave = space.is_slave_owned()[group] if space.mpc is not None else np.zeros(n_rows, dtype=bool)
         n_global = comm.allreduce(n_rows)
         self.P = []
         for level, Pl in enumerate(coarse):
             (m_loc, _), (c_loc, C) = Pl.getSizes()
+            drop = None
             if level == len(coarse) - 1:  # the finest: the system's (group's) layout
-                nodes, kinds, rsizes = node_of_row, field_of_row, (n_rows, n_global)
+                nodes, kinds, rsizes, drop = node_of_row, field_of_row, (n_rows, n_global), slave
             else:  # coarse to coarse, interlaced on both sides
                 nodes = np.repeat(np.arange(m_loc, dtype=np.int64), nf)
                 kinds = np.tile(np.arange(nf, dtype=np.int64), m_loc)
                 rsizes = (nf * m_loc, nf * Pl.getSizes()[0][1])
-            self.P.append(_expand(Pl, nodes, kinds, nf, rsizes, (nf * c_loc, nf * C), comm))
+            self.P.append(_expand(Pl, nodes, kinds, nf, rsizes, (nf * c_loc, nf * C), comm, drop))
         pc.destroy()
         scalar.destroy()
+        if top is not None:
+            top.destroy()
 
     def configure(self, ksp: PETSc.KSP) -> None:
         """Make ``ksp``'s PC the multigrid on these interpolations (levels from the KSP's options)."""
         pc = ksp.getPC()
+        if self.degree > 1:  # ILU(0) of a P2 matrix (positive off-diagonals) is unstable: ILU(1)
+            key = f"{ksp.getOptionsPrefix() or ''}mg_levels_{self.levels - 1}_sub_pc_factor_levels"
+            if not PETSc.Options().hasName(key):
+                PETSc.Options().setValue(key, 1)
         pc.setType(PETSc.PC.Type.MG)
         pc.setMGLevels(self.levels)
         for level, P in enumerate(self.P, start=1):

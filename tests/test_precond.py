@@ -186,6 +186,34 @@ def test_membrane_mg_step_matches_direct(boundary, Ca):
     assert diff <= 1e-8 * scale, diff / scale
 
 
+@pytest.mark.mpi
+def test_membrane_mg_p2_on_a_coarse_mesh():
+    """With P2 fields MembraneMG starts with a P2 → P1 level (the interpolation), then the P1
+    hierarchy; on a coarse mesh (h = ε = 0.1, Ca = 36) it gives MUMPS's φ to 1e-8. It is not
+    robust on fine P2 meshes (docs/implicit.md): hence not the P2 default."""
+    from femvesicle.membrane import MembraneStep as Step
+    over = ["mesh.h_membrane=0.1", "mesh.h_bulk=0.25", "interface.eps_phi=0.1", "interface.eps_c=0.1",
+            "physics.flow='shear'", "time.dt=0.01", "mesh.degree=2"]
+    cfg = config.load(overrides=over)
+    assert cfg.solver.membrane == "direct"
+    mesh, _, ft = mesh_from_config(MPI.COMM_WORLD, cfg)
+    phis = []
+    for mode in ("direct", "mg"):
+        cfg_m = config.load(overrides=over + [f"solver.membrane='{mode}'"])
+        st = initial_state(mesh, ft, cfg_m)
+        step = Step(st, cfg_m)
+        rec = step.advance(0.01)
+        if mode == "mg":
+            assert step.mg.degree == 2 and step.mg.levels >= 2
+            assert rec.iterations <= 40, rec.iterations  # measured 3 on one process, 26 on two
+        phis.append(st.phi.x.array.copy())
+        step.destroy()
+    n = st.phi.function_space.dofmap.index_map.size_local
+    diff = MPI.COMM_WORLD.allreduce(np.abs(phis[1][:n] - phis[0][:n]).max(), op=MPI.MAX)
+    scale = MPI.COMM_WORLD.allreduce(np.abs(phis[0][:n]).max(), op=MPI.MAX)
+    assert diff <= 1e-8 * scale, diff / scale
+
+
 def test_membrane_mg_refuses_mixed_elements():
     """MembraneMG needs one element for every field: a P2 × P1 space is refused by name."""
     from dolfinx import fem as dfem, mesh as dmesh
