@@ -42,7 +42,9 @@ node by node), the coarse operators are Galerkin (Pᵀ J P, rebuilt with J), and
 is smoothed by two GMRES iterations with ILU(0) (block Jacobi + ILU(0) across processes),
 which couples the three fields of a node as the vertex-block smoothers of the
 finite-difference multigrid of the paper's authors do. The coarsest level is solved by
-MUMPS. `solver.membrane = "mg"` selects it in Step 1.
+MUMPS. `solver.membrane = "mg"` selects it in Step 1 (the default in 3D with P1). With P2
+fields a P2 → P1 interpolation level comes first; that version converges on coarse meshes
+only (docs/implicit.md).
 `solver.membrane = "block"` selects it in Step 1 (femvesicle/membrane.py), as an experimental
 choice: at Ca = 0.01 it does not reach 10⁻¹⁰ in 300 iterations on the finer meshes, and it
 is not used in the coupled step yet (docs/implicit.md).
@@ -267,8 +269,6 @@ def attach(ksp: PETSc.KSP, ctx) -> None:
     pc = ksp.getPC()
     pc.setType(PETSc.PC.Type.PYTHON)
     pc.setPythonContext(ctx)
-
-
 
 
 #: the membrane multigrid (MembraneMG) under FGMRES: options of the KSP's prefix

@@ -22,11 +22,16 @@ def test_dimension_dependent_defaults():
     # 3D-sized cells unless given (2 eps_phi, the coarsest allowed; h_bulk 0.4), stated for the log
     assert (cfg.mesh.h_membrane, cfg.mesh.h_bulk) == (0.1, 0.4)
     assert config.applied_defaults(cfg) == ("mesh.h_membrane = 0.1 (3D default: 2 interface.eps_phi)",
-                                            "mesh.h_bulk = 0.4 (3D default)")
-    c2 = config.load(overrides=["mesh.dim=3", "interface.eps_phi=0.08", "mesh.h_bulk=0.5"])
+                                            "mesh.h_bulk = 0.4 (3D default)",
+                                            'solver.membrane = "mg" (3D P1 default)')
+    c2 = config.load(overrides=["mesh.dim=3", "interface.eps_phi=0.08", "mesh.h_bulk=0.5", "solver.membrane='direct'"])
     assert (c2.mesh.h_membrane, c2.mesh.h_bulk) == (0.16, 0.5) and len(config.applied_defaults(c2)) == 1
+    # the membrane multigrid is the 3D default with P1 only (docs/implicit.md); 2D keeps MUMPS
+    assert cfg.solver.membrane == "mg"
+    assert config.load(overrides=["mesh.dim=3", "mesh.degree=2"]).solver.membrane == "direct"
     two = config.load()
     assert (two.mesh.h_membrane, two.mesh.h_bulk) == (0.025, 0.25) and config.applied_defaults(two) == ()
+    assert two.solver.membrane == "direct"
     # the resolved file gives every key: no defaults are applied when it is loaded again
     assert config.applied_defaults(config.from_dict(cfg.to_dict())) == ()
     assert config.from_dict(cfg.to_dict()) == cfg
