@@ -15,6 +15,11 @@ the same Mat every step) and a KSP with options prefix ``composition_``:
   (the c and ω_c index sets are set), e.g.
   ``-composition_pc_fieldsplit_type schur -composition_pc_fieldsplit_schur_fact_type full``.
 
+- ``"mg"``: FGMRES with the monolithic multigrid femvesicle.precond.MembraneMG on
+  (c, ω_c) (its hierarchy under ``-composition_hierarchy_...``), to rtol 10⁻¹²: 4–11
+  iterations on every mesh measured, 7–17× faster than MUMPS on a 72k-dof 3D mesh
+  (docs/composition.md).
+
 Any ``-composition_...`` PETSc option overrides these defaults.
 
 A step never writes NaN into the state: its ``system`` (solvers.LinearSystem)
@@ -48,10 +53,14 @@ from petsc4py import PETSc
 
 from femvesicle.forms import energy as E
 from femvesicle.forms.composition import composition_forms
+from femvesicle.precond import MG, MembraneMG
 from femvesicle.solvers import DIRECT, LinearSystem, Record, lagged_lu
 
 #: cfg.solver.composition = "iterative": GMRES + lagged MUMPS LU (see module docstring).
 ITERATIVE = lagged_lu(rtol=1e-11, atol=1e-15)
+#: cfg.solver.composition = "mg": FGMRES + MembraneMG. 1e-12: c off the membrane is a harmonic
+#: extension held only by δ, and at 1e-10 it differed from MUMPS's by up to 1e-4 there
+MULTIGRID = {**MG, "ksp_rtol": 1e-12, "ksp_atol": 1e-15}
 
 PREFIX = "composition_"
 
@@ -94,11 +103,18 @@ class CompositionStep:
                                  degree=state.degree, c_well=i.c_well)
         #: periodic MPC on W with walls_periodic; plain dolfinx with box_shear
         self.space = phase_space(self.W, cfg)
-        iterative = cfg.solver.composition == "iterative"
+        mode = cfg.solver.composition
+        iterative = mode == "iterative"
         self.system = LinearSystem(
-            fem.form(a), fem.form(L), self.space, PREFIX, ITERATIVE if iterative else DIRECT,
-            fields=(state.c, state.omega_c), guess="fields" if iterative else None,
+            fem.form(a), fem.form(L), self.space, PREFIX,
+            {"iterative": ITERATIVE, "mg": MULTIGRID}.get(mode, DIRECT),
+            fields=(state.c, state.omega_c), guess="fields" if mode != "direct" else None,
             lag={"max_age": 10**9, "max_its": refactor_its} if iterative else None, splits=("c", "omega_c"))
+        self.mg = None
+        if mode == "mg":
+            self.mg = MembraneMG(self.space, ufl.TrialFunctions(self.W)[0], ufl.TestFunctions(self.W)[0],
+                                 PREFIX + "hierarchy_")
+            self.mg.configure(self.system.ksp)
         # ∫ζ_φ c with the current φ, c: the conserved quantity.
         self._mass = fem.form(E.zeta(state.phi, i.eps_phi) * state.c * ufl.dx)
 
@@ -134,6 +150,8 @@ class CompositionStep:
 
     def destroy(self) -> None:
         self.system.destroy()
+        if self.mg is not None:
+            self.mg.destroy()
 
 
 # ---------------------------------------------------------------- fixed membrane (section 3.1)

@@ -182,8 +182,10 @@ class SolverConfig:
                         choices=("direct", "iterative", "block", "mg"), default_doc="mg (3D, P1) / direct")
     composition: str = key("direct", "composition step (c, ω_c) of the split scheme and of fixed-membrane runs: "
                            "direct (MUMPS LU every step) or iterative (GMRES preconditioned by the MUMPS LU of an "
-                           "earlier step); the implicit coupling has c, ω_c in its own system",
-                           choices=("direct", "iterative"))
+                           "earlier step) or mg (FGMRES with the monolithic multigrid femvesicle.precond."
+                           "MembraneMG: 4–11 iterations on every mesh measured, docs/composition.md); the "
+                           "implicit coupling has c, ω_c in its own system",
+                           choices=("direct", "iterative", "mg"))
     pressure_update: str = key("incremental", "incremental: the paper's p += p̃; rotational: docs/fluid.md (the shear "
                                "configurations use it, docs/coupled.md)", choices=("incremental", "rotational"))
     fluid: str = key("iterative", "tentative velocity. iterative: CG + one BoomerAMG V-cycle per velocity component, "

@@ -22,7 +22,6 @@ import ufl
 from dolfinx import fem
 from dolfinx import mesh as dmesh
 from mpi4py import MPI
-from petsc4py import PETSc
 
 from femvesicle import config
 from femvesicle.composition import CompositionStep, run_fixed_membrane
@@ -164,11 +163,14 @@ def test_failed_solve_leaves_state_unchanged():
 
 # ---------------------------------------------------------------- conservation
 @pytest.mark.mpi
-@pytest.mark.parametrize("solver", ["direct", "iterative"])
+@pytest.mark.parametrize("solver", ["direct", "iterative", "mg"])
 def test_conservation_circle(solver):
-    """∫ζ_φ c is conserved to 1e-10 relative (random ±1 start, growing Δt)."""
+    """∫ζ_φ c is conserved to 1e-10 relative (random ±1 start, growing Δt), with each solver;
+    the multigrid's c agrees with MUMPS's on the membrane."""
     cfg = make_cfg(eps=0.05).replace(solver={"composition": solver})
     st = fixed_state(cfg, h0=0.2, a_ld=0.3, seed=1)
+    ref = State.on_mesh(st.mesh)  # the same start on the same mesh (partitions vary between meshes)
+    ref.phi.x.array[:], ref.c.x.array[:] = st.phi.x.array, st.c.x.array
     m0 = zeta_mass(st, cfg)
     drift = []
 
@@ -180,12 +182,18 @@ def test_conservation_circle(solver):
     assert abs(zeta_mass(st, cfg) - m0) / abs(m0) < 1e-10
     if solver == "iterative":  # the factorization is reused over steps
         assert stepper.composition.system.lag.setups < 25
+    if solver == "mg":
+        run_fixed_membrane(ref, cfg.replace(solver={"composition": "direct"}), 25, dt=growing_dt(1e-5, 1e-2, 1.3))
+        band = np.abs(ref.phi.x.array) < 0.9
+        diff = MPI.COMM_WORLD.allreduce(np.abs(st.c.x.array - ref.c.x.array)[band].max(initial=0.0), op=MPI.MAX)
+        assert diff < 1e-7, diff
 
 
 @pytest.mark.mpi
-def test_conservation_sphere():
+@pytest.mark.parametrize("solver", ["direct", "mg"])
+def test_conservation_sphere(solver):
     """Same on a small sphere (coarse 3D band mesh)."""
-    cfg = make_cfg(dim=3, eps=0.1, radius=0.6, L=1.0, h=1 / 12, band=3.0)
+    cfg = make_cfg(dim=3, eps=0.1, radius=0.6, L=1.0, h=1 / 12, band=3.0).replace(solver={"composition": solver})
     st = fixed_state(cfg, h0=1 / 3, a_ld=0.3, seed=2)
     m0 = zeta_mass(st, cfg)
     drift = []
