@@ -189,8 +189,10 @@ def config_for(dim: int, h: float, eps: float, dt: float, Ca: float, degree: int
         mesh = {"dim": 3, "h_membrane": h, "h_bulk": max(0.4, 2 * h), "half_lengths": [1.2, 1.0, 1.0],
                 "band_width": 0.25, "degree": degree}
         extra = {"vesicle": {"axes": [0.6, 0.45, 0.45]}}
+    # the reference solve is MUMPS whatever the dimension's default (3D: "mg")
     return config.from_dict({"mesh": mesh, "interface": {"eps_phi": eps, "eps_c": eps},
-                             "physics": {"Ca": Ca}, "time": {"dt": dt}, **extra})
+                             "physics": {"Ca": Ca}, "time": {"dt": dt},
+                             "solver": {"membrane": "direct", "composition": "direct"}, **extra})
 
 
 def mean_tension(step, st, eps) -> float:
