@@ -14,9 +14,8 @@ import time
 
 import ufl
 from mpi4py import MPI
-from petsc4py import PETSc
 
-from membrane_pc import config_for
+from membrane_pc import config_for, phi_rel_diff
 from femvesicle import precond
 from femvesicle.composition import CompositionStep
 from femvesicle.initial import initial_state
@@ -37,10 +36,6 @@ def main() -> None:
     comm = MPI.COMM_WORLD
     eps = a.eps or (0.05 if a.dim == 2 else 0.1)
     hs = a.h or ([0.05, 0.025, 0.0125] if a.dim == 2 else [0.1, 0.07, 0.05])
-    opts = PETSc.Options()
-    for k, v in precond.MG.items():
-        if not opts.hasName("bench_cmg_" + k):
-            opts.setValue("bench_cmg_" + k, v)
     if comm.rank == 0:
         print(f"{a.dim}D, eps = {eps}, FGMRES rtol {a.rtol:g}, {comm.size} rank(s)")
         print(f"{'h':>7} {'dt':>7} {'dofs':>8} {'levels':>6} {'its':>5} {'mg s':>6} {'direct s':>8} {'c rel diff':>10}")
@@ -59,10 +54,7 @@ def main() -> None:
             x_direct = s.x.copy()
             mg = precond.MembraneMG(step.space, ufl.TrialFunctions(step.W)[0], ufl.TestFunctions(step.W)[0],
                                     "bench_cmg_hierarchy_")
-            ksp = PETSc.KSP().create(comm)
-            ksp.setOptionsPrefix("bench_cmg_")
-            ksp.setOperators(s.A)
-            ksp.setFromOptions()
+            ksp = precond._inner_ksp(comm, "bench_cmg_", s.A, precond.MG)
             mg.configure(ksp)
             ksp.setTolerances(rtol=a.rtol, atol=1e-14, max_it=300)
             x = s.A.createVecRight()
@@ -70,18 +62,12 @@ def main() -> None:
             t0 = time.perf_counter()
             ksp.solve(s.b, x)
             t_mg = time.perf_counter() - t0
-            f = field_index_sets(step.W)
-            c_mg, c_d = x.getSubVector(f[0]), x_direct.getSubVector(f[0])
-            d = c_mg.copy()
-            d.axpy(-1.0, c_d)
-            rel = d.norm(PETSc.NormType.INFINITY) / c_d.norm(PETSc.NormType.INFINITY)
-            x.restoreSubVector(f[0], c_mg)
-            x_direct.restoreSubVector(f[0], c_d)
+            rel = phi_rel_diff(x, x_direct, field_index_sets(step.W)[0])  # of c here
             its = ksp.getIterationNumber() if ksp.getConvergedReason() > 0 else f"fail({ksp.getConvergedReason()})"
             if comm.rank == 0:
                 print(f"{h:7.4g} {dt:7.1e} {s.A.getSize()[0]:8d} {mg.levels:6d} {its!s:>5} {t_mg:6.2f} "
                       f"{t_direct:8.2f} {rel:10.1e}", flush=True)
-            for obj in (ksp, x, x_direct, d):
+            for obj in (ksp, x, x_direct):
                 obj.destroy()
             mg.destroy()
             step.destroy()

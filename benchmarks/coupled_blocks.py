@@ -202,9 +202,7 @@ def mg_membrane(sub, step, inner_rtol=None) -> None:
 
     opts = PETSc.Options()
     pre = "fieldsplit_membrane_"
-    for k, v in precond.MG.items():
-        if not opts.hasName(pre + k):
-            opts.setValue(pre + k, v)
+    precond.set_defaults(pre, precond.MG)
     opts[pre + "ksp_type"] = "preonly" if inner_rtol is None else "fgmres"
     if inner_rtol is not None:
         opts[pre + "ksp_rtol"] = inner_rtol

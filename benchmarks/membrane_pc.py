@@ -204,6 +204,26 @@ def mean_tension(step, st, eps) -> float:
     return num / den
 
 
+def phi_rel_diff(x: PETSc.Vec, x_direct: PETSc.Vec, phi: PETSc.IS) -> float:
+    """max |φ − φ_direct| / max |φ_direct| over the dofs of ``phi``."""
+    a, b = x.getSubVector(phi), x_direct.getSubVector(phi)
+    d = a.copy()
+    d.axpy(-1.0, b)
+    rel = d.norm(PETSc.NormType.INFINITY) / b.norm(PETSc.NormType.INFINITY)
+    x.restoreSubVector(phi, a)
+    x_direct.restoreSubVector(phi, b)
+    d.destroy()
+    return rel
+
+
+def unit_of(cfg, mesh, cache: dict) -> float:
+    """The Poisson unit of this mesh, measured once per (dim, h)."""
+    key = (cfg.mesh.dim, cfg.mesh.h_membrane)
+    if key not in cache:
+        cache[key] = poisson_unit(mesh)
+    return cache[key]
+
+
 def run_case(cfg, dt: float, rtol: float, unit_cache: dict, schur: str = "product", shift: str = "none"):
     comm = MPI.COMM_WORLD
     mesh, _, ft = mesh_from_config(comm, cfg)
@@ -246,21 +266,11 @@ def run_case(cfg, dt: float, rtol: float, unit_cache: dict, schur: str = "produc
     t0 = time.perf_counter()
     ksp.solve(s.b, x)
     t_iter = time.perf_counter() - t0
-    reason = ksp.getConvergedReason()
-    phi_i, phi_d = x.getSubVector(fields[0]), x_direct.getSubVector(fields[0])
-    diff = phi_i.copy()
-    diff.axpy(-1.0, phi_d)
-    rel = diff.norm(PETSc.NormType.INFINITY) / phi_d.norm(PETSc.NormType.INFINITY)
-    x.restoreSubVector(fields[0], phi_i)
-    x_direct.restoreSubVector(fields[0], phi_d)
-    key = (cfg.mesh.dim, cfg.mesh.h_membrane)
-    if key not in unit_cache:
-        unit_cache[key] = poisson_unit(st.mesh)
-    unit = unit_cache[key]
-    out = dict(dofs=s.A.getSize()[0], its=ksp.getIterationNumber(), reason=reason,
+    out = dict(dofs=s.A.getSize()[0], its=ksp.getIterationNumber(), reason=ksp.getConvergedReason(),
                vcycles=ctx.vcycles if schur in ("product", "twolevel") else ctx.inner_its,
-               t_iter=t_iter, t_direct=t_direct, unit=unit, rel=rel, s=ctx.s)
-    for obj in (ksp, x, x_direct, diff):
+               t_iter=t_iter, t_direct=t_direct, unit=unit_of(cfg, st.mesh, unit_cache),
+               rel=phi_rel_diff(x, x_direct, fields[0]), s=ctx.s)
+    for obj in (ksp, x, x_direct):
         obj.destroy()
     ctx.destroy()
     step.destroy()
@@ -275,14 +285,7 @@ def run_mg(cfg, step, s, x_direct, t_direct, rtol, unit_cache):
     t0 = time.perf_counter()
     mg = precond.MembraneMG(step.space, ufl.TrialFunctions(W)[0], ufl.TestFunctions(W)[0], "bench_hier_")
     t_hier = time.perf_counter() - t0
-    opts = PETSc.Options()
-    for k, v in precond.MG.items():
-        if not opts.hasName("bench_mg_" + k):
-            opts.setValue("bench_mg_" + k, v)
-    ksp = PETSc.KSP().create(comm)
-    ksp.setOptionsPrefix("bench_mg_")
-    ksp.setOperators(s.A)
-    ksp.setFromOptions()
+    ksp = precond._inner_ksp(comm, "bench_mg_", s.A, precond.MG)
     mg.configure(ksp)
     ksp.setTolerances(rtol=rtol, atol=1e-14, max_it=300)
     x = s.A.createVecRight()
@@ -290,19 +293,11 @@ def run_mg(cfg, step, s, x_direct, t_direct, rtol, unit_cache):
     t0 = time.perf_counter()
     ksp.solve(s.b, x)
     t_iter = time.perf_counter() - t0
-    phi_i, phi_d = x.getSubVector(fields[0]), x_direct.getSubVector(fields[0])
-    diff = phi_i.copy()
-    diff.axpy(-1.0, phi_d)
-    rel = diff.norm(PETSc.NormType.INFINITY) / phi_d.norm(PETSc.NormType.INFINITY)
-    x.restoreSubVector(fields[0], phi_i)
-    x_direct.restoreSubVector(fields[0], phi_d)
-    key = (cfg.mesh.dim, cfg.mesh.h_membrane)
-    if key not in unit_cache:
-        unit_cache[key] = poisson_unit(step.state.mesh)
     out = dict(dofs=s.A.getSize()[0], its=ksp.getIterationNumber(), reason=ksp.getConvergedReason(),
-               vcycles=ksp.getIterationNumber(), t_iter=t_iter, t_direct=t_direct, unit=unit_cache[key], rel=rel,
+               vcycles=ksp.getIterationNumber(), t_iter=t_iter, t_direct=t_direct,
+               unit=unit_of(cfg, step.state.mesh, unit_cache), rel=phi_rel_diff(x, x_direct, fields[0]),
                s=(mg.levels, t_hier, 0.0))
-    for obj in (ksp, x, x_direct, diff):
+    for obj in (ksp, x, x_direct):
         obj.destroy()
     mg.destroy()
     step.destroy()

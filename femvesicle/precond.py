@@ -84,11 +84,16 @@ def factor_coefficients(p: float, q: float) -> tuple[float, float, float]:
     return s, s, q / (s * s)
 
 
-def _inner_ksp(comm, prefix: str, A: PETSc.Mat, opts: dict) -> PETSc.KSP:
+def set_defaults(prefix: str, opts: dict) -> None:
+    """Put ``opts`` under ``prefix`` in PETSc's options database where the user has not set them."""
     o = PETSc.Options()
     for k, v in opts.items():
         if not o.hasName(prefix + k):
             o.setValue(prefix + k, v)
+
+
+def _inner_ksp(comm, prefix: str, A: PETSc.Mat, opts: dict) -> PETSc.KSP:
+    set_defaults(prefix, opts)
     ksp = PETSc.KSP().create(comm)
     ksp.setOptionsPrefix(prefix)
     ksp.setOperators(A)
@@ -354,10 +359,7 @@ class MembraneMG:
 
             top = cpp_petsc.interpolation_matrix(V1._cpp_object, collapsed[0][0]._cpp_object)
             top.assemble()
-        o = PETSc.Options()
-        for k, v in HIERARCHY.items():
-            if not o.hasName(prefix + k):
-                o.setValue(prefix + k, v)
+        set_defaults(prefix, HIERARCHY)
         pc = PETSc.PC().create(comm)
         pc.setOptionsPrefix(prefix)
         pc.setType(PETSc.PC.Type.GAMG)

@@ -156,6 +156,27 @@ def test_failed_mass_solve_is_a_solver_error_and_equal_factors_are_built_once():
         step.system.destroy()
 
 
+def mg_against_direct(over, check):
+    """One Step 1 from the same state on one mesh with solver.membrane = "direct" and "mg";
+    ``check(step, record)`` inspects the mg step. Returns (max |φ_mg − φ_direct|, max |φ_direct|)."""
+    from femvesicle.membrane import MembraneStep
+
+    mesh, _, ft = mesh_from_config(MPI.COMM_WORLD, config.load(overrides=over))
+    phis = []
+    for mode in ("direct", "mg"):
+        cfg = config.load(overrides=over + [f"solver.membrane='{mode}'"])
+        st = initial_state(mesh, ft, cfg)
+        step = MembraneStep(st, cfg)
+        rec = step.advance(0.01)
+        if mode == "mg":
+            check(step, rec)
+        phis.append(st.phi.x.array.copy())
+        step.destroy()
+    n = st.phi.function_space.dofmap.index_map.size_local
+    diff = MPI.COMM_WORLD.allreduce(np.abs(phis[1][:n] - phis[0][:n]).max(), op=MPI.MAX)
+    return diff, MPI.COMM_WORLD.allreduce(np.abs(phis[0][:n]).max(), op=MPI.MAX)
+
+
 @pytest.mark.mpi
 @pytest.mark.parametrize("boundary", ["box_shear", "walls_periodic"])
 @pytest.mark.parametrize("Ca", [36.0, 0.01])
@@ -164,25 +185,14 @@ def test_membrane_mg_step_matches_direct(boundary, Ca):
     with and without the periodic constraints, at Ca = 36 and at Ca = 0.01, where MembranePC
     fails on fine meshes; few iterations (measured: 3 at Ca = 36 and 23–26 at 0.01 on one
     process, 8–9 and 26–28 on two, where the ILU is per process)."""
-    from femvesicle.membrane import MembraneStep as Step
     over = ["mesh.h_membrane=0.1", "mesh.h_bulk=0.25", "interface.eps_phi=0.1", "interface.eps_c=0.1",
             "physics.flow='shear'", f"physics.boundary='{boundary}'", "time.dt=0.01", f"physics.Ca={Ca}"]
-    cfg = config.load(overrides=over)
-    mesh, _, ft = mesh_from_config(MPI.COMM_WORLD, cfg)
-    phis = []
-    for mode in ("direct", "mg"):
-        cfg_m = config.load(overrides=over + [f"solver.membrane='{mode}'"])
-        st = initial_state(mesh, ft, cfg_m)
-        step = Step(st, cfg_m)
-        rec = step.advance(0.01)
-        if mode == "mg":
-            assert step.mg.levels >= 2
-            assert 0 < rec.iterations <= (15 if Ca > 1 else 50), rec.iterations
-        phis.append(st.phi.x.array.copy())
-        step.destroy()
-    n = st.phi.function_space.dofmap.index_map.size_local
-    diff = MPI.COMM_WORLD.allreduce(np.abs(phis[1][:n] - phis[0][:n]).max(), op=MPI.MAX)
-    scale = MPI.COMM_WORLD.allreduce(np.abs(phis[0][:n]).max(), op=MPI.MAX)
+
+    def check(step, rec):
+        assert step.mg.levels >= 2
+        assert 0 < rec.iterations <= (15 if Ca > 1 else 50), rec.iterations
+
+    diff, scale = mg_against_direct(over, check)
     assert diff <= 1e-8 * scale, diff / scale
 
 
@@ -191,26 +201,15 @@ def test_membrane_mg_p2_on_a_coarse_mesh():
     """With P2 fields MembraneMG starts with a P2 → P1 level (the interpolation), then the P1
     hierarchy; on a coarse mesh (h = ε = 0.1, Ca = 36) it gives MUMPS's φ to 1e-8. It is not
     robust on fine P2 meshes (docs/implicit.md): hence not the P2 default."""
-    from femvesicle.membrane import MembraneStep as Step
     over = ["mesh.h_membrane=0.1", "mesh.h_bulk=0.25", "interface.eps_phi=0.1", "interface.eps_c=0.1",
             "physics.flow='shear'", "time.dt=0.01", "mesh.degree=2"]
-    cfg = config.load(overrides=over)
-    assert cfg.solver.membrane == "direct"
-    mesh, _, ft = mesh_from_config(MPI.COMM_WORLD, cfg)
-    phis = []
-    for mode in ("direct", "mg"):
-        cfg_m = config.load(overrides=over + [f"solver.membrane='{mode}'"])
-        st = initial_state(mesh, ft, cfg_m)
-        step = Step(st, cfg_m)
-        rec = step.advance(0.01)
-        if mode == "mg":
-            assert step.mg.degree == 2 and step.mg.levels >= 2
-            assert rec.iterations <= 40, rec.iterations  # measured 3 on one process, 26 on two
-        phis.append(st.phi.x.array.copy())
-        step.destroy()
-    n = st.phi.function_space.dofmap.index_map.size_local
-    diff = MPI.COMM_WORLD.allreduce(np.abs(phis[1][:n] - phis[0][:n]).max(), op=MPI.MAX)
-    scale = MPI.COMM_WORLD.allreduce(np.abs(phis[0][:n]).max(), op=MPI.MAX)
+    assert config.load(overrides=over).solver.membrane == "direct"
+
+    def check(step, rec):
+        assert step.mg.degree == 2 and step.mg.levels >= 2
+        assert rec.iterations <= 40, rec.iterations  # measured 3 on one process, 26 on two
+
+    diff, scale = mg_against_direct(over, check)
     assert diff <= 1e-8 * scale, diff / scale
 
 
