@@ -5,7 +5,7 @@
     python benchmarks/coupled_step.py --config configs/sec32_d070_small.toml [--steps N]
     python benchmarks/coupled_step.py --coupling implicit --config configs/shear_2d.toml --eps 0.05 --h 0.025
     python benchmarks/coupled_step.py --coupling implicit --small3d --h 0.25 --eps 0.125 [--dt DT]
-                                      [--coupled anderson|iterative|direct]
+                                      [--coupled anderson|iterative|direct|mg]
     mpirun -n 2 python benchmarks/coupled_step.py --dim 3
 
 Both modes also print the "unit" of issue 12 — one P1 Poisson solve (CG +
@@ -52,7 +52,7 @@ def main():
     ap.add_argument("--boundary", default=None, help="physics.boundary")
     ap.add_argument("--fluid", default=None, help="solver.fluid (iterative or direct)")
     ap.add_argument("--coupling", choices=("split", "implicit"), default="split")
-    ap.add_argument("--coupled", choices=("anderson", "iterative", "direct"), default=None,
+    ap.add_argument("--coupled", choices=("anderson", "iterative", "direct", "mg"), default=None,
                     help="implicit: solver.coupled (default: the config's)")
     ap.add_argument("--small3d", action="store_true", help="the small 3D shear box of tests/test_coupled.py "
                     "(box [1.2, 1, 1], axes [0.6, 0.45, 0.45], h_bulk max(0.5, 2h), band 0.25)")

@@ -115,6 +115,7 @@ class CompositionStep:
             self.mg = MembraneMG(self.space, ufl.TrialFunctions(self.W)[0], ufl.TestFunctions(self.W)[0],
                                  PREFIX + "hierarchy_")
             self.mg.configure(self.system.ksp)
+            self.system.after_reset = lambda: self.mg.configure(self.system.ksp)  # reset frees PCMG's levels
         # ∫ζ_φ c with the current φ, c: the conserved quantity.
         self._mass = fem.form(E.zeta(state.phi, i.eps_phi) * state.c * ufl.dx)
 

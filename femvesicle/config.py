@@ -200,8 +200,10 @@ class SolverConfig:
                        "LU of an earlier Jacobian applied once per iteration, accelerated by Anderson mixing, the "
                        "Jacobian refactored when the iteration stalls (docs/implicit.md, \"Anderson\"); iterative: "
                        "Newton, GMRES preconditioned by a kept MUMPS LU, refactored when GMRES needs many "
-                       "iterations; direct: Newton, MUMPS LU every iteration",
-                       choices=("anderson", "iterative", "direct"))
+                       "iterations; direct: Newton, MUMPS LU every iteration; mg: Newton, FGMRES with the "
+                       "monolithic multigrid femvesicle.precond.CoupledMG on the whole system (O(N); Ca ≥ 0.1, "
+                       "docs/implicit.md)",
+                       choices=("anderson", "iterative", "direct", "mg"))
     newton_max: int = key(10, "coupling = implicit: Newton iterations per step at most; not converged by then "
                           "is a solver failure (1: one linearized step, accepted as it is); the first step of a run, "
                           "from the initial state, may take 3 times as many; with coupled = anderson, 4 iterations "

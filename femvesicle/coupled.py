@@ -62,6 +62,12 @@ Solver (``solver.coupled``):
   kept over iterations and steps and refactored when GMRES needs more than
   ``refactor_its`` (8) iterations;
 - "direct" = Newton, MUMPS every iteration.
+- "mg" = Newton, FGMRES (rtol 10⁻¹⁰) with the monolithic multigrid femvesicle.precond.CoupledMG
+  on the whole system (options ``-coupled_mg_levels_...``, the
+  scalar hierarchy ``-coupled_hierarchy_...``), kept over iterations and steps until FGMRES needs
+  ``MG_GROWTH`` × the iterations of its first solve. O(N) memory and iterations at Ca ≥ 0.1; it does
+  not converge at Ca = 0.01 with Δt ≥ 5·10⁻³ (docs/implicit.md, "The whole coupled system by
+  multigrid").
 
 Every mode starts from the linear predictor wⁿ + Δt (wⁿ − wⁿ⁻¹)/(tⁿ − tⁿ⁻¹) (the
 two latest step start times this stepper saw; none on its first step or after a
@@ -92,11 +98,17 @@ from femvesicle.forms import energy as E
 from femvesicle.forms.composition import quadrature_degrees
 from femvesicle.forms.membrane import b_expression, quadrature_degree
 from femvesicle.membrane import is_periodic, phase_space
+from femvesicle.precond import COUPLED_MG, CoupledMG
 from femvesicle.solvers import DIRECT, LinearSystem, Projector, Record, SolverError, lagged_lu
 
 log = logging.getLogger("femvesicle")
 
 ITERATIVE = lagged_lu(rtol=1e-10, atol=1e-14)
+#: solver.coupled = "mg": FGMRES with CoupledMG to the tolerance of "iterative"
+MULTIGRID = {**COUPLED_MG, "ksp_rtol": 1e-10, "ksp_atol": 1e-14}
+#: solver.coupled = "mg": the multigrid (its Galerkin products and ILU factorizations) is kept over
+#: Newton iterations and steps until FGMRES needs more than this × the iterations of its first solve
+MG_GROWTH = 1.5
 #: solver.coupled = "anderson": iterations (one LU application each) per solver.newton_max
 ANDERSON_PER_NEWTON = 4
 #: the mixing depth: differences of the last iterates kept
@@ -215,12 +227,19 @@ class ImplicitCoupled:
         J = ufl.derivative(F, self.w, ufl.TrialFunction(W))
         self.mode = cfg.solver.coupled
         iterative = self.mode == "iterative"
+        defaults = {"iterative": ITERATIVE, "mg": MULTIGRID}.get(self.mode, DIRECT)
         self.system = LinearSystem(
-            fem.form(J), fem.form(-F), self.space, PREFIX, ITERATIVE if iterative else DIRECT, bcs=bcs,
+            fem.form(J), fem.form(-F), self.space, PREFIX, defaults, bcs=bcs,
             fields=(state.u, self.p_hat, state.phi, state.omega, state.g, self.lam_hat, state.c, state.omega_c,
                     self._b.out),
             splits=forms.FIELDS,
-            lag={"max_age": 10**9, "max_its": refactor_its} if iterative else None)
+            lag=({"max_age": 10**9, "max_its": refactor_its} if iterative else
+                 {"max_age": 10**9, "growth": MG_GROWTH} if self.mode == "mg" else None))
+        self.mg = None
+        if self.mode == "mg":
+            self.mg = CoupledMG(self.space, forms.FIELDS.index("p"), PREFIX + "hierarchy_", bcs)
+            self.mg.configure(self.system.ksp)
+            self.system.after_reset = lambda: self.mg.configure(self.system.ksp)
         self.newton_max, self.newton_tol = cfg.solver.newton_max, cfg.solver.newton_tol
         #: iterations a step (after the first) may take before it is a solver failure
         if self.newton_max == 1 and self.mode == "anderson":
@@ -556,6 +575,8 @@ class ImplicitCoupled:
 
     def destroy(self) -> None:
         self.system.destroy()
+        if self.mg is not None:
+            self.mg.destroy()
         self._b.destroy()
         if self.multiplier:
             self._e.destroy()

@@ -219,6 +219,7 @@ class MembraneStep:
             self.mg = MembraneMG(self.space, ufl.TrialFunctions(self.W)[0], ufl.TestFunctions(self.W)[0],
                                  self.prefix + "hierarchy_")
             self.mg.configure(self.system.ksp)
+            self.system.after_reset = lambda: self.mg.configure(self.system.ksp)  # reset frees PCMG's levels
         self.check_dt(cfg.time.first_dt)
 
     def _mean_tension(self) -> float:

@@ -45,7 +45,12 @@ finite-difference multigrid of the paper's authors do. The coarsest level is sol
 MUMPS. `solver.membrane = "mg"` selects it in Step 1 (the default in 3D with P1). With P2
 fields a P2 → P1 interpolation level comes first; that version converges on coarse meshes
 only (docs/implicit.md).
-`solver.membrane = "block"` selects it in Step 1 (femvesicle/membrane.py), as an experimental
+:class:`CoupledMG` — the same construction for the whole implicit coupled system (u, p̂, φ, ω,
+g, λ̂, c, ω_c, b̃): a node level holding every field as P1 on the vertices (the P2 velocity
+interpolated from it), then the aggregation hierarchy; ILU(1) on every level.
+`solver.coupled = "mg"` selects it (docs/implicit.md, "The whole coupled system by multigrid").
+
+MembranePC: `solver.membrane = "block"` selects it in Step 1 (femvesicle/membrane.py), as an experimental
 choice: at Ca = 0.01 it does not reach 10⁻¹⁰ in 300 iterations on the finer meshes, and it
 is not used in the coupled step yet (docs/implicit.md).
 """
@@ -415,6 +420,152 @@ class MembraneMG:
             key = f"{ksp.getOptionsPrefix() or ''}mg_levels_{self.levels - 1}_sub_pc_factor_levels"
             if not PETSc.Options().hasName(key):
                 PETSc.Options().setValue(key, 1)
+        pc.setType(PETSc.PC.Type.MG)
+        pc.setMGLevels(self.levels)
+        for level, P in enumerate(self.P, start=1):
+            pc.setMGInterpolation(level, P)
+        ksp.setFromOptions()
+
+    def destroy(self) -> None:
+        for P in self.P:
+            P.destroy()
+        self.P = []
+
+
+#: the coupled step's multigrid (CoupledMG) under FGMRES: as MG, with ILU(1) on every level
+#: (ILU(0) of the full coupled matrix did not converge: 2D ε = h = 0.05, Ca = 36, Δt = 0.02) and
+#: four smoothing iterations (2D h = ε/2: 40 outer iterations against 78 with two)
+COUPLED_MG = {**MG, "mg_levels_ksp_max_it": 4, "mg_levels_sub_pc_factor_levels": 1}
+
+
+class CoupledMG:
+    """The interpolations of a monolithic multigrid for a mixed system whose sub-spaces live on
+    one mesh: the coupled step's (u, p̂, φ, ω, g, λ̂, c, ω_c, b̃) on P2ᵈ × P1 × Pk⁷
+    (docs/implicit.md, "The whole coupled system by multigrid").
+
+    Levels, finest first:
+
+    - the system's own space;
+    - the *node level*: every field, each component of a vector field, as a P1 function on the
+      vertices (the nodes of the scalar sub-space ``node_sub``), the fields interlaced node by
+      node. The transfer T to the finest level injects the fields on the node element and
+      interpolates the others (P1 → P2: dolfinx's interpolation matrix, exact for P1);
+    - smoothed aggregation (GAMG) of the scalar K + M of the node sub-space, each prolongation
+      P acting on all fields alike, P ⊗ I_nf, as in MembraneMG.
+
+    Rows of T at Dirichlet dofs (``bcs``) and MPC slaves are empty: no coarse correction there.
+    Coarse operators are Galerkin (Tᵀ J T ...). With ILU smoothing on every level (COUPLED_MG)
+    the Galerkin node-level operator, an equal-order P1 velocity–pressure system, needed no
+    stabilization at Ca ≥ 0.1 (docs/implicit.md); at Ca = 0.01 and Δt ≥ 5·10⁻³ the method does
+    not converge.
+
+    Args:
+        space: the ConstrainedSpace of the system (its layout, MPC or not).
+        node_sub: the index of a scalar sub-space whose element defines the nodes (P1).
+        prefix: options prefix of the hierarchy's GAMG (defaults HIERARCHY).
+        bcs: the system's Dirichlet conditions (their owned dofs get no coarse part).
+    """
+
+    def __init__(self, space, node_sub: int, prefix: str, bcs=()):
+        import dolfinx.cpp.fem.petsc as cpp_petsc
+
+        from femvesicle.solvers import field_index_sets
+
+        W = space.V
+        comm = W.mesh.comm
+        if W.dofmap.index_map_bs != 1:
+            raise ValueError("CoupledMG: the system's space must be a mixed space (block size 1)")
+        imap = W.dofmap.index_map
+        n_own, w0 = imap.size_local, imap.local_range[0]
+        element = W.sub(node_sub).ufl_element()
+        Vn, m_node = W.sub(node_sub).collapse()
+        m_node = np.asarray(m_node, dtype=np.int64)
+        nmap = Vn.dofmap.index_map
+        nn_own, n0 = nmap.size_local, nmap.local_range[0]
+        if np.any(m_node[:nn_own] >= n_own):
+            raise ValueError("CoupledMG: a node's dof is owned by another process than the node")
+        # the node numbering: a node-sub dof's position among the node field's owned dofs of W
+        first = field_index_sets(W)[node_sub]
+        pos = np.searchsorted(first.getIndices() - w0, m_node[:nn_own])
+        offset = comm.exscan(nn_own) or 0
+        n_nodes = comm.allreduce(nn_own)
+        node = fem.Function(Vn)  # its global node number, ghosts included
+        node.x.array[:nn_own] = offset + pos
+        node.x.scatter_forward()
+        node_of = np.rint(node.x.array).astype(np.int64)
+        ghosts = np.asarray(nmap.ghosts, dtype=np.int64)
+        g_order = np.argsort(ghosts)
+
+        def local_node_dof(g):  # Vn's global dof numbers → local (owned or ghost)
+            out = g - n0
+            off = (g < n0) | (g >= n0 + nn_own)
+            out[off] = nn_own + g_order[np.searchsorted(ghosts, g[off], sorter=g_order)]
+            return out
+
+        X = Vn.tabulate_dof_coordinates()
+        components = []  # (sub-space, field index at the node level)
+        for k in range(W.num_sub_spaces):
+            sub = W.sub(k)
+            n_comp = sub.num_sub_spaces
+            components += [sub.sub(j) for j in range(n_comp)] if n_comp else [sub]
+        nf = len(components)
+        rows, cols, vals = [], [], []
+        for f, sub in enumerate(components):
+            Vf, mf = sub.collapse()
+            mf = np.asarray(mf, dtype=np.int64)
+            n_f = Vf.dofmap.index_map.size_local
+            if np.any(mf[:n_f] >= n_own):
+                raise ValueError("CoupledMG: a field's dof is owned by another process than in the system")
+            if sub.ufl_element() == element:
+                if Vf.dofmap.index_map.size_local != nn_own or not np.allclose(Vf.tabulate_dof_coordinates(), X):
+                    raise ValueError("CoupledMG: a field on the node element is numbered unlike the nodes")
+                rows.append(mf[:nn_own])
+                cols.append(nf * node_of[:nn_own] + f)
+                vals.append(np.ones(nn_own))
+            else:  # interpolated from the nodes (exact for P1)
+                I_f = cpp_petsc.interpolation_matrix(Vn._cpp_object, Vf._cpp_object)
+                I_f.assemble()
+                ip, jp, vp = I_f.getValuesCSR()
+                I_f.destroy()
+                rows.append(np.repeat(mf[:n_f], np.diff(ip)))
+                cols.append(nf * node_of[local_node_dof(np.asarray(jp, dtype=np.int64))] + f)
+                vals.append(vp)
+        rows, cols, vals = (np.concatenate(a) for a in (rows, cols, vals))
+        keep = np.abs(vals) > 1e-14
+        rows, cols, vals = rows[keep], cols[keep], vals[keep]
+        order = np.lexsort((cols, rows))
+        rows, cols, vals = rows[order], cols[order], vals[order]
+        indptr = np.searchsorted(rows, np.arange(n_own + 1)).astype(PETSc.IntType)
+        T = PETSc.Mat().createAIJ(((n_own, imap.size_global), (nf * nn_own, nf * n_nodes)),
+                                  csr=(indptr, cols.astype(PETSc.IntType), vals), comm=comm)
+        # the scalar hierarchy on the node field, in the system's layout (MPC slaves: identity rows)
+        u_n, v_n = ufl.TrialFunctions(W)[node_sub], ufl.TestFunctions(W)[node_sub]
+        big = space.matrix(fem.form((ufl.inner(ufl.grad(u_n), ufl.grad(v_n)) + u_n * v_n) * ufl.dx))
+        scalar = big.createSubMatrix(first, first)
+        big.destroy()
+        set_defaults(prefix, HIERARCHY)
+        pc = PETSc.PC().create(comm)
+        pc.setOptionsPrefix(prefix)
+        pc.setType(PETSc.PC.Type.GAMG)
+        pc.setOperators(scalar)
+        pc.setFromOptions()
+        pc.setUp()
+        self.P = []
+        for level in range(1, pc.getMGLevels()):
+            Pl = pc.getMGInterpolation(level)
+            (m_loc, M), (c_loc, C) = Pl.getSizes()
+            nodes = np.repeat(np.arange(m_loc, dtype=np.int64), nf)
+            kinds = np.tile(np.arange(nf, dtype=np.int64), m_loc)
+            self.P.append(_expand(Pl, nodes, kinds, nf, (nf * m_loc, nf * M), (nf * c_loc, nf * C), comm))
+        self.P.append(T)
+        self.levels = len(self.P) + 1
+        self.fields = nf
+        pc.destroy()
+        scalar.destroy()
+
+    def configure(self, ksp: PETSc.KSP) -> None:
+        """Make ``ksp``'s PC the multigrid on these interpolations (levels from the KSP's options)."""
+        pc = ksp.getPC()
         pc.setType(PETSc.PC.Type.MG)
         pc.setMGLevels(self.levels)
         for level, P in enumerate(self.P, start=1):

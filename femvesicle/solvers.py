@@ -344,6 +344,8 @@ class LinearSystem:
         self.lag = PCLag(self.ksp, **(lag or {}))
         self._slaves = space.is_slave_owned().nonzero()[0] if self.guess == "previous" else ()
         self.total = Record()  # over the lifetime
+        #: called after the preconditioner was reset (to set up again what the reset freed)
+        self.after_reset = None
         self.last = Record()  # of the last solve
 
     # ------------------------------------------------------------ assembly
@@ -441,6 +443,8 @@ class LinearSystem:
         A, P = self.ksp.getOperators()
         self.ksp.getPC().reset()
         self.ksp.setOperators(A, P)
+        if self.after_reset is not None:  # e.g. a PCMG's interpolations, which the reset freed
+            self.after_reset()
         self.lag.forget()
 
     def gather(self, w: fem.Function | None = None) -> None:

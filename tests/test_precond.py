@@ -1,4 +1,4 @@
-"""femvesicle.precond: the membrane block preconditioner (issue 12, docs/implicit.md).
+"""femvesicle.precond: the membrane block preconditioners and the coupled multigrid (issue 12, docs/implicit.md).
 
 The symbol bound of the three-factor Schur approximation, and that FGMRES with
 MembranePC solves Step 1's system to the direct solution (φ to 1e-8 relative), with
@@ -222,3 +222,70 @@ def test_membrane_mg_refuses_mixed_elements():
     W = dfem.FunctionSpace(msh, el)
     with pytest.raises(ValueError, match="do not share one element"):
         precond.MembraneMG(ConstrainedSpace(W), ufl.TrialFunctions(W)[0], ufl.TestFunctions(W)[0], "test_mgmix_")
+
+
+def coupled_mg_against_direct(over, dt):
+    """One implicit coupled step from the same state on one mesh with solver.coupled = "direct"
+    and "mg". Returns (the mg stepper's Record and Newton iterations, max |φ_mg − φ_direct|,
+    max |u_mg − u_direct|, max |u_direct|), over all ranks."""
+    from femvesicle.coupled import ImplicitCoupled
+
+    comm = MPI.COMM_WORLD
+    mesh, _, ft = mesh_from_config(comm, config.load(overrides=over))
+    out = []
+    for mode in ("direct", "mg"):
+        cfg = config.load(overrides=over + [f"solver.coupled='{mode}'"])
+        st = initial_state(mesh, ft, cfg)
+        step = ImplicitCoupled(st, cfg)
+        rec = step.advance(dt)
+        n_u = st.u.function_space.dofmap.index_map.size_local * st.u.function_space.dofmap.index_map_bs
+        out.append((rec, step.newton_its, st.phi.x.array[:st.phi.function_space.dofmap.index_map.size_local].copy(),
+                    st.u.x.array[:n_u].copy(), step.mg.levels if step.mg is not None else 0))
+        step.destroy()
+    (_, _, phi_d, u_d, _), (rec, its, phi_m, u_m, levels) = out
+
+    def mx(a):
+        return comm.allreduce(float(np.abs(a).max(initial=0.0)), op=MPI.MAX)
+    return rec, its, levels, mx(phi_m - phi_d), mx(u_m - u_d), mx(u_d)
+
+
+COUPLED_OVER = ["mesh.h_membrane=0.1", "mesh.h_bulk=0.25", "interface.eps_phi=0.1", "interface.eps_c=0.1",
+                "composition.a_ld=0.7", "solver.coupling='implicit'", "physics.flow='shear'"]
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("boundary", ["box_shear", "walls_periodic"])
+def test_coupled_mg_step_matches_direct(boundary):
+    """solver.coupled = "mg" (Newton, FGMRES + CoupledMG on the whole coupled system) gives MUMPS's
+    φ and u to 1e-8, with and without the periodic constraints, on 1 and 2 ranks, in few
+    iterations per linear solve (two a Newton iteration: the step and the area column;
+    measured 15–19 on one process, 20–33 on two)."""
+    rec, its, levels, dphi, du, u_max = coupled_mg_against_direct(
+        COUPLED_OVER + [f"physics.boundary='{boundary}'"], 1e-3)
+    assert levels >= 3  # the system, the node level, at least one aggregation level
+    assert rec.iterations <= 45 * 2 * its, rec.iterations / (2 * its)
+    assert dphi <= 1e-8, dphi
+    assert du <= 1e-8 * u_max, du / u_max
+
+
+def test_multigrid_survives_a_preconditioner_reset():
+    """LinearSystem resets a preconditioner whose build failed (and redoes its analysis); a reset
+    frees PCMG's levels and interpolations, and a PCMG solve without them aborts the process.
+    The multigrid steps set them up again (LinearSystem.after_reset): Step 1 with
+    solver.membrane = "mg" after a reset gives the φ of a step without one."""
+    over = ["mesh.h_membrane=0.1", "mesh.h_bulk=0.25", "interface.eps_phi=0.1", "interface.eps_c=0.1",
+            "physics.flow='shear'", "time.dt=0.01", "solver.membrane='mg'"]
+    cfg = config.load(overrides=over)
+    mesh, _, ft = mesh_from_config(MPI.COMM_WORLD, cfg)
+    phis = []
+    for reset in (False, True):
+        st = initial_state(mesh, ft, cfg)
+        step = MembraneStep(st, cfg)
+        step.advance(0.01)
+        if reset:
+            step.system._reset_pc()
+        rec = step.advance(0.01)
+        assert 0 < rec.iterations <= 15
+        phis.append(st.phi.x.array.copy())
+        step.destroy()
+    assert np.abs(phis[1] - phis[0]).max() <= 1e-9
