@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import time
 
-import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc
 
@@ -71,7 +70,7 @@ def main() -> None:
         cfg, step = first_jacobian(comm, a.dim, h, eps, a.dt, a.Ca, boundary=a.boundary)
         A, b = step.system.A, step.system.b
         t0 = time.perf_counter()
-        mg = precond.CoupledMG(step.space, FIELDS.index("p"), "cmg_hierarchy_", step.system.bcs)
+        mg = precond.CoupledMG(step.space, FIELDS.index("p"), "cmg_hierarchy_")
         t_h = time.perf_counter() - t0
         x, reason, its, sec = solve(A, b, "cmg_", mg.configure)
         r = b.duplicate()

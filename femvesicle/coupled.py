@@ -65,9 +65,9 @@ Solver (``solver.coupled``):
 - "mg" = Newton, FGMRES (rtol 10⁻¹⁰) with the monolithic multigrid femvesicle.precond.CoupledMG
   on the whole system (options ``-coupled_mg_levels_...``, the
   scalar hierarchy ``-coupled_hierarchy_...``), kept over iterations and steps until FGMRES needs
-  ``MG_GROWTH`` × the iterations of its first solve. O(N) memory and iterations at Ca ≥ 0.1; it does
-  not converge at Ca = 0.01 with Δt ≥ 5·10⁻³ (docs/implicit.md, "The whole coupled system by
-  multigrid").
+  ``MG_GROWTH`` × the iterations of its first solve. Bounded memory and iterations in 3D at Ca ≥ 0.1, but
+  thousands of Poisson units a step, and no convergence at Ca = 0.01 (docs/implicit.md, "The
+  whole coupled system by multigrid").
 
 Every mode starts from the linear predictor wⁿ + Δt (wⁿ − wⁿ⁻¹)/(tⁿ − tⁿ⁻¹) (the
 two latest step start times this stepper saw; none on its first step or after a
@@ -237,7 +237,7 @@ class ImplicitCoupled:
                  {"max_age": 10**9, "growth": MG_GROWTH} if self.mode == "mg" else None))
         self.mg = None
         if self.mode == "mg":
-            self.mg = CoupledMG(self.space, forms.FIELDS.index("p"), PREFIX + "hierarchy_", bcs)
+            self.mg = CoupledMG(self.space, forms.FIELDS.index("p"), PREFIX + "hierarchy_")
             self.mg.configure(self.system.ksp)
             self.system.after_reset = lambda: self.mg.configure(self.system.ksp)
         self.newton_max, self.newton_tol = cfg.solver.newton_max, cfg.solver.newton_tol

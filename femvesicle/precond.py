@@ -453,20 +453,19 @@ class CoupledMG:
     - smoothed aggregation (GAMG) of the scalar K + M of the node sub-space, each prolongation
       P acting on all fields alike, P ⊗ I_nf, as in MembraneMG.
 
-    Rows of T at Dirichlet dofs (``bcs``) and MPC slaves are empty: no coarse correction there.
-    Coarse operators are Galerkin (Tᵀ J T ...). With ILU smoothing on every level (COUPLED_MG)
+    T keeps the Dirichlet and MPC slave rows (identity rows of the system): with them dropped,
+    coarse dofs without fine rows made PETSc's Galerkin product fail on 2 ranks. Coarse operators are Galerkin (Tᵀ J T ...). With ILU smoothing on every level (COUPLED_MG)
     the Galerkin node-level operator, an equal-order P1 velocity–pressure system, needed no
-    stabilization at Ca ≥ 0.1 (docs/implicit.md); at Ca = 0.01 and Δt ≥ 5·10⁻³ the method does
-    not converge.
+    stabilization at Ca ≥ 0.1 (docs/implicit.md); at Ca = 0.01 the method does not converge
+    (Δt = 0.002–0.02 measured, 2D ε = h = 0.05).
 
     Args:
         space: the ConstrainedSpace of the system (its layout, MPC or not).
         node_sub: the index of a scalar sub-space whose element defines the nodes (P1).
         prefix: options prefix of the hierarchy's GAMG (defaults HIERARCHY).
-        bcs: the system's Dirichlet conditions (their owned dofs get no coarse part).
     """
 
-    def __init__(self, space, node_sub: int, prefix: str, bcs=()):
+    def __init__(self, space, node_sub: int, prefix: str):
         import dolfinx.cpp.fem.petsc as cpp_petsc
 
         from femvesicle.solvers import field_index_sets
@@ -503,7 +502,7 @@ class CoupledMG:
             return out
 
         X = Vn.tabulate_dof_coordinates()
-        components = []  # (sub-space, field index at the node level)
+        components = []  # the scalar sub-spaces, vector fields by component: the node level's fields
         for k in range(W.num_sub_spaces):
             sub = W.sub(k)
             n_comp = sub.num_sub_spaces

@@ -259,7 +259,7 @@ def test_coupled_mg_step_matches_direct(boundary):
     """solver.coupled = "mg" (Newton, FGMRES + CoupledMG on the whole coupled system) gives MUMPS's
     φ and u to 1e-8, with and without the periodic constraints, on 1 and 2 ranks, in few
     iterations per linear solve (two a Newton iteration: the step and the area column;
-    measured 15–19 on one process, 20–33 on two)."""
+    measured 17–22 on one process, 26–27 on two; φ to 2·10⁻¹³, u to 4·10⁻¹² relative)."""
     rec, its, levels, dphi, du, u_max = coupled_mg_against_direct(
         COUPLED_OVER + [f"physics.boundary='{boundary}'"], 1e-3)
     assert levels >= 3  # the system, the node level, at least one aggregation level
