@@ -201,8 +201,8 @@ class SolverConfig:
                        "Jacobian refactored when the iteration stalls (docs/implicit.md, \"Anderson\"); iterative: "
                        "Newton, GMRES preconditioned by a kept MUMPS LU, refactored when GMRES needs many "
                        "iterations; direct: Newton, MUMPS LU every iteration; mg: Newton, FGMRES with the "
-                       "monolithic multigrid femvesicle.precond.CoupledMG on the whole system (O(N); Ca ≥ 0.1, "
-                       "docs/implicit.md)",
+                       "monolithic multigrid femvesicle.precond.CoupledMG on the whole system (bounded iterations and "
+                       "memory on 3D meshes, but slow; fails at Ca = 0.01; docs/implicit.md)",
                        choices=("anderson", "iterative", "direct", "mg"))
     newton_max: int = key(10, "coupling = implicit: Newton iterations per step at most; not converged by then "
                           "is a solver failure (1: one linearized step, accepted as it is); the first step of a run, "

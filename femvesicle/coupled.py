@@ -65,8 +65,8 @@ Solver (``solver.coupled``):
 - "mg" = Newton, FGMRES (rtol 10⁻¹⁰) with the monolithic multigrid femvesicle.precond.CoupledMG
   on the whole system (options ``-coupled_mg_levels_...``, the
   scalar hierarchy ``-coupled_hierarchy_...``), kept over iterations and steps until FGMRES needs
-  ``MG_GROWTH`` × the iterations of its first solve. Bounded memory and iterations in 3D at Ca ≥ 0.1, but
-  thousands of Poisson units a step, and no convergence at Ca = 0.01 (docs/implicit.md, "The
+  ``MG_GROWTH`` × the iterations of its first solve. Bounded memory and iterations on 3D meshes at Ca = 36 (Ca = 0.1
+  measured in 2D only), but thousands of Poisson units a step, and no convergence at Ca = 0.01 (docs/implicit.md, "The
   whole coupled system by multigrid").
 
 Every mode starts from the linear predictor wⁿ + Δt (wⁿ − wⁿ⁻¹)/(tⁿ − tⁿ⁻¹) (the
