@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/shear_time.py [--cases 2d-ca36 2d-ca0.05 3d-small] [--window T0 T1]
                                               [--schemes split implicit] [--json out.json]
-                                              [--coupled anderson iterative]
+                                              [--coupled anderson iterative] [--set KEY=VALUE ...]
 
 Cases (issue 11, "Cost of a shear time"):
 
@@ -48,8 +48,9 @@ SPLIT_DT = {"2d-ca36": 4e-4, "2d-ca0.05": 5e-5, "3d-small": 1e-3}
 
 
 def measure(case: str, scheme: str, window: tuple[float, float], split_steps: int = 100,
-            coupled: str = "anderson") -> dict:
+            coupled: str = "anderson", extra: tuple[str, ...] = ()) -> dict:
     path, over = CASES[case]
+    over = over + list(extra)
     if scheme == "split":  # fixed Δt: the cost per step is all there is to measure
         window = (10 * SPLIT_DT[case], (10 + split_steps) * SPLIT_DT[case])
     over = over + ["physics.flow='shear'", f"time.t_end={window[1]}"]
@@ -84,7 +85,8 @@ def measure(case: str, scheme: str, window: tuple[float, float], split_steps: in
     if scheme == "implicit":
         scheme = f"implicit/{coupled}"
     return {"case": case, "scheme": scheme, "seconds_per_shear_time": seconds / span,
-            "steps_per_shear_time": steps / span, "rejected": rejected, "dofs": dofs, "ranks": comm.size}
+            "steps_per_shear_time": steps / span, "rejected": rejected, "dofs": dofs, "ranks": comm.size,
+            "set": list(extra)}
 
 
 def main():
@@ -94,13 +96,16 @@ def main():
     ap.add_argument("--window", nargs=2, type=float, default=[0.2, 0.6])
     ap.add_argument("--split-steps", type=int, default=100)
     ap.add_argument("--coupled", nargs="+", default=["anderson"], choices=["anderson", "iterative", "direct"])
+    ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
+                    help="config overrides for every run, as femvesicle run --set (e.g. time.tol=0.01)")
     ap.add_argument("--json")
     a = ap.parse_args()
     out = []
     for case in a.cases:
         runs = [(s, m) for s in a.schemes for m in (a.coupled if s == "implicit" else [None])]
         for scheme, mode in runs:
-            r = measure(case, scheme, tuple(a.window), a.split_steps, coupled=mode or "anderson")
+            r = measure(case, scheme, tuple(a.window), a.split_steps, coupled=mode or "anderson",
+                        extra=tuple(a.set))
             out.append(r)
             if MPI.COMM_WORLD.rank == 0:
                 print(f"{case:10s} {r['scheme']:18s} {r['seconds_per_shear_time']:9.1f} s per shear time, "

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import math
 import os
 import sys
 import time
@@ -35,6 +34,7 @@ from femvesicle.diagnostics import count_domains
 from femvesicle.forms import energy as E
 from femvesicle.initial import initial_state
 from femvesicle.meshes.box import mesh_from_config
+from femvesicle.surface import surface_domains
 
 #: Configurations per dimension: ε_φ = ε_c, h_membrane, h_bulk, half box L, ensemble size,
 #: t_end and the growing time step dt0 → dt_max.
@@ -48,6 +48,10 @@ PRESETS = {
         "small": dict(eps=0.1, h=0.1, h_bulk=0.4, L=1.5, seeds=3, t_end=1.0, dt0=1e-4, dt_max=2e-2),
         "paper": dict(eps=0.02, h=0.0234, h_bulk=0.2, L=1.5, seeds=10, t_end=2.0, dt0=1e-6, dt_max=2e-3),
         "ci": dict(eps=0.12, h=0.2, h_bulk=0.5, L=1.5, seeds=1, t_end=0.006, dt0=1e-3, dt_max=2e-3),
+        # issue 16's ε = 0.05 ensemble, h = 1.5 ε: ~38k P1 dofs, ~2 s a step with the multigrid
+        # composition solver (MUMPS: ~10 s)
+        "eps005": dict(eps=0.05, h=0.075, h_bulk=0.4, L=1.5, seeds=10, t_end=1.0, dt0=1e-4, dt_max=1e-2,
+                       composition="mg"),
     },
 }
 
@@ -62,6 +66,7 @@ def make_config(dim: int, preset: dict, a_ld: float, seed: int, init: str = "ran
         "physics": {"Cn": 0.12, "Pe_Gamma": 1.0, "kappa_B": 1.0, "sigma_S": 1.0, "fix_membrane": True},
         "interface": {"eps_phi": eps, "eps_c": eps},
         "time": {"dt": preset["dt0"], "t_end": preset["t_end"]},
+        "solver": {"composition": preset.get("composition", "direct")},
     })
 
 
@@ -80,8 +85,13 @@ def n_steps_for(preset: dict, rate: float = 1.1) -> tuple[int, callable]:
 
 
 def run_one(cfg, mesh_cache: dict, comm=MPI.COMM_WORLD, n_steps=None, dt=None, snapshot=None):
-    """One fixed-membrane run, a row per step (t, perimeter, E_line, area, mass, n_ld, n_lo);
-    snapshot(state, row) after each row if given.  Returns (rows, state)."""
+    """One fixed-membrane run, a row per step (t, perimeter, E_line, area, mass, n_ld, n_lo,
+    n_ld_band, n_lo_band); snapshot(state, row) after each row if given.  Returns (rows, state).
+
+    n_ld, n_lo are counted on the membrane surface φ_h = 0 (femvesicle.surface, domains of
+    at least surface.MIN_FRACTION of its area); n_ld_band, n_lo_band are the older count on
+    the volumetric band |φ| < 0.9, kept for comparison: where domains are thin against the
+    band it merges and splits them (issue 14, docs/regimes.md)."""
     key = (cfg.mesh, cfg.vesicle)
     if key not in mesh_cache:
         mesh_cache[key] = mesh_from_config(comm, cfg)
@@ -100,8 +110,10 @@ def run_one(cfg, mesh_cache: dict, comm=MPI.COMM_WORLD, n_steps=None, dt=None, s
         row = {"t": s.t}
         for k, f in forms.items():
             row[k] = comm.allreduce(fem.assemble_scalar(f), op=MPI.SUM)
-        row["n_ld"] = count_domains(s, +1, band=0.9)
-        row["n_lo"] = count_domains(s, -1, band=0.9)
+        dom = surface_domains(s)
+        row["n_ld"], row["n_lo"] = dom.n_ld, dom.n_lo
+        row["n_ld_band"] = count_domains(s, +1, band=0.9)
+        row["n_lo_band"] = count_domains(s, -1, band=0.9)
         rows.append(row)
         if snapshot is not None:
             snapshot(s, row)
@@ -127,8 +139,9 @@ def coarsening_slope(t, size, t_min, t_max):
     return float(np.polyfit(np.log(t[sel]), np.log(size[sel]), 1)[0])
 
 
-def write_outputs(out: Path, dim: int, results: dict, comm=MPI.COMM_WORLD) -> dict:
-    """CSV per a_ld (ensemble statistics) and one PNG; returns the summary numbers."""
+def write_outputs(out: Path, dim: int, results: dict, comm=MPI.COMM_WORLD, tag: str = "") -> dict:
+    """CSV per a_ld (ensemble statistics) and one PNG (``domains_{dim}d{tag}.png``); returns
+    the summary numbers."""
     summary = {}
     if comm.rank != 0:
         return summary
@@ -144,13 +157,15 @@ def write_outputs(out: Path, dim: int, results: dict, comm=MPI.COMM_WORLD) -> di
         _, pmin, pmean, pmax = ensemble_stats(runs, "perimeter")
         _, _, area, _ = ensemble_stats(runs, "area")
         _, _, nlo, _ = ensemble_stats(runs, "n_lo")
+        _, _, nld_band, _ = ensemble_stats(runs, "n_ld_band")
         with open(out / f"domains_{dim}d_ald{a_ld:.1f}.csv", "w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(["t", "n_ld_min", "n_ld_mean", "n_ld_max", "perimeter_min", "perimeter_mean",
-                        "perimeter_max", "n_lo_mean", "area"])
+                        "perimeter_max", "n_lo_mean", "area", "n_ld_band_mean"])
             for k in range(t.size):
                 w.writerow([f"{t[k]:.6g}", int(nmin[k]), f"{nmean[k]:.4g}", int(nmax[k]), f"{pmin[k]:.6g}",
-                            f"{pmean[k]:.6g}", f"{pmax[k]:.6g}", f"{nlo[k]:.4g}", f"{area[k]:.6g}"])
+                            f"{pmean[k]:.6g}", f"{pmax[k]:.6g}", f"{nlo[k]:.4g}", f"{area[k]:.6g}",
+                        f"{nld_band[k]:.4g}"])
         for ax, (lo, mid, hi, name) in zip(axes[:, j], [(nmin, nmean, nmax, "number of l_d domains"),
                                                         (pmin, pmean, pmax, "total perimeter ∫ζ_φζ_c")]):
             ax.plot(t[1:], mid[1:], "b-", label="mean")
@@ -168,7 +183,7 @@ def write_outputs(out: Path, dim: int, results: dict, comm=MPI.COMM_WORLD) -> di
         summary[a_ld] = {"t": t, "n_mean": nmean, "n_min": nmin, "n_max": nmax, "p_mean": pmean,
                          "size_p": size_p, "size_n": size_n}
     fig.tight_layout()
-    fig.savefig(out / f"domains_{dim}d.png", dpi=120)
+    fig.savefig(out / f"domains_{dim}d{tag}.png", dpi=120)
     plt.close(fig)
     return summary
 

@@ -8,6 +8,8 @@
    membrane (the φ = 0 isosurface) coloured by c at a few times (pyvista, offscreen).
 
     python demos/phase_separation_3d.py                 # --small (default)
+    python demos/phase_separation_3d.py --preset eps005 --a-ld 0.3 --patterns 12   # issue 16: ε = 0.05,
+    python demos/phase_separation_3d.py --preset eps005 --a-ld 0.7 --patterns 6    #   10 seeds (two processes)
     mpirun -n 64 python demos/phase_separation_3d.py --paper   # Ω = [−1.5, 1.5]³, ε = 0.02
     CI=1 python demos/phase_separation_3d.py            # seconds
 
@@ -49,10 +51,13 @@ def render(state, path: Path, title: str) -> None:
     pl.close()
 
 
-def patterns(preset: dict, out: Path, comm, n_steps: int, dt) -> dict:
-    """12 domains at a_lo = 0.64 and 6 at a_lo = 0.65; pictures at 4 times; final counts."""
+def patterns(preset: dict, out: Path, comm, n_steps: int, dt, which=(12, 6)) -> dict:
+    """12 domains at a_lo = 0.64 and 6 at a_lo = 0.65 (those in ``which``); pictures at 4
+    times; final counts."""
     result = {}
     for n_dom, a_lo in ((12, 0.64), (6, 0.65)):
+        if n_dom not in which:
+            continue
         cfg = make_config(3, preset, 1 - a_lo, 0, init="domains", n_domains=n_dom)
         shots = set(np.unique(np.geomspace(1, n_steps, 4).astype(int)).tolist()) | {0}
 
@@ -66,7 +71,8 @@ def patterns(preset: dict, out: Path, comm, n_steps: int, dt) -> dict:
         if comm.rank == 0:
             r0, r = rows[0], rows[-1]
             print(f"  pattern {n_dom} (a_lo = {a_lo}): n_lo {r0['n_lo']} -> {r['n_lo']}, "
-                  f"n_ld {r0['n_ld']} -> {r['n_ld']} at t = {r['t']:.3g}", flush=True)
+                  f"n_ld {r0['n_ld']} -> {r['n_ld']} at t = {r['t']:.3g} (band count: n_lo {r0['n_lo_band']} -> "
+                  f"{r['n_lo_band']}, n_ld {r0['n_ld_band']} -> {r['n_ld_band']})", flush=True)
     return result
 
 
@@ -75,11 +81,15 @@ def main(argv=None):
     g = ap.add_mutually_exclusive_group()
     g.add_argument("--small", action="store_true", help="default")
     g.add_argument("--paper", action="store_true", help="the paper's Ω and ε (cluster)")
+    g.add_argument("--preset", choices=sorted(PRESETS[3]), help="a preset by name (eps005: issue 16's ε = 0.05)")
     ap.add_argument("--seeds", type=int, default=None)
+    ap.add_argument("--a-ld", type=float, nargs="+", default=[0.3, 0.7], help="the ensembles' a_ld (default 0.3 0.7)")
+    ap.add_argument("--patterns", type=int, nargs="*", choices=(12, 6), default=[12, 6],
+                    help="the symmetric patterns to run (none: --patterns with no value)")
     ap.add_argument("--skip-ensemble", action="store_true", help="only the symmetric patterns")
     ap.add_argument("--out", default="demos/output/phase_separation_3d")
     args = ap.parse_args(argv)
-    name = "paper" if args.paper else ("ci" if "CI" in os.environ else "small")
+    name = args.preset or ("paper" if args.paper else ("ci" if "CI" in os.environ else "small"))
     preset = dict(PRESETS[3][name])
     if args.seeds:
         preset["seeds"] = args.seeds
@@ -92,20 +102,23 @@ def main(argv=None):
         print(f"[3D {name}] eps = {preset['eps']}, h = {preset['h']}, {preset['seeds']} seeds, "
               f"t_end = {preset['t_end']}, {n_steps} steps, {comm.size} rank(s)", flush=True)
     t0 = time.time()
-    patterns(preset, out, comm, n_steps, dt)
+    patterns(preset, out, comm, n_steps, dt, which=args.patterns)
     if not args.skip_ensemble:
         mesh_cache, results = {}, {}
-        for a_ld in (0.3, 0.7):
+        for a_ld in args.a_ld:
             runs = []
             for seed in range(preset["seeds"]):
                 rows, _ = run_one(make_config(3, preset, a_ld, seed), mesh_cache, comm, n_steps=n_steps, dt=dt)
                 runs.append(rows)
                 if comm.rank == 0:
                     r = rows[-1]
-                    print(f"  a_ld {a_ld} seed {seed}: n_ld = {r['n_ld']}, n_lo = {r['n_lo']}, "
-                          f"perimeter {r['perimeter']:.4g} ({time.time() - t0:.0f} s)", flush=True)
+                    print(f"  a_ld {a_ld} seed {seed}: t = {r['t']:.3g}, n_ld = {r['n_ld']}, n_lo = {r['n_lo']} "
+                          f"(band count {r['n_ld_band']}, {r['n_lo_band']}), perimeter {r['perimeter']:.4g}, "
+                          f"drift of ∫ζc {abs(r['mass'] - rows[0]['mass']) / abs(rows[0]['mass']):.1e} "
+                          f"({time.time() - t0:.0f} s)", flush=True)
             results[a_ld] = runs
-        summary = write_outputs(out, 3, results, comm)
+        tag = "" if sorted(args.a_ld) == [0.3, 0.7] else "_ald" + "_".join(f"{a:.1f}" for a in args.a_ld)
+        summary = write_outputs(out, 3, results, comm, tag=tag)
         if comm.rank == 0:
             print_summary(summary, (10 * preset["dt_max"], preset["t_end"]))
     if comm.rank == 0:
