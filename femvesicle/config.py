@@ -140,8 +140,8 @@ class TimeConfig:
                        ge=0)
     dt_min: float = key(1e-5, "with dt = \"auto\": the first and the smallest step", gt=0)
     dt_max: float = key(0.05, "with dt = \"auto\": the largest step", gt=0)
-    tol: float = key(1e-3, "with dt = \"auto\": the accepted local error per step, max |φ error| and "
-                     "max |u error| / (γ H) (docs/coupled.md)", gt=0)
+    tol: float = key(1e-3, "with dt = \"auto\": the accepted local error per step, max |φ error|, "
+                     "max |(1 − φ²)² c error| and (Re ≥ 0.01) max |u error| / (γ H) (docs/implicit.md)", gt=0)
 
     @property
     def auto(self) -> bool:

@@ -7,7 +7,13 @@ predictor x_p = xⁿ + (Δt/Δt_old)(xⁿ − xⁿ⁻¹),
     e ≈ Δt/(Δt + Δt_old) · (xⁿ⁺¹ − x_p)
 
 (the backward-Euler error is −Δt²x''/2, the predictor's +Δt(Δt + Δt_old)x''/2).
-The measure is err = max(‖e_φ‖∞, ‖e_u‖∞/U) / tol with U = max(γH, ‖u‖∞). A step
+The measure is err = max(‖e_φ‖∞, ‖(1 − φ²)² e_c‖∞, ‖e_u‖∞/U) / tol with U = max(γH, ‖u‖∞).
+The weight of c is the stop test's (femvesicle.coupled, ``_change_measure``): ζ(φ)/ζ(0) on
+the equilibrium profile, so c counts on the membrane, where it acts, and not in the bulk,
+where it is a δ-regularized Cahn–Hilliard that carries nothing. Why c at all: where the
+domains move along a membrane that keeps its shape (tank treading carrying a domain,
+phase treading, a fixed membrane) the φ estimate is near zero and would let Δt grow to
+dt_max whatever the domain boundaries do. A step
 with err ≤ 1 is accepted and the next Δt is Δt·min(1.5, max(0.2, 0.8/√err)); one with
 err > 1, a solver failure, non-finite fields, or (without shear) an energy increase
 is rejected: the State and the stepper's history are restored, Δt shrinks, the
@@ -111,8 +117,9 @@ class StepControl:
         self.U = abs(p.gamma) * H if p.flow == "shear" else 0.0
         self.test_u = p.Re >= RE_ALGEBRAIC
         self.last_u_error = float("nan")  # ‖e_u‖∞/U / tol of the last estimate
+        self.last_c_error = float("nan")  # ‖(1 − φ²)² e_c‖∞ / tol of the last estimate
         self.energy = EnergyMonitor(state, cfg) if self.auto and p.flow != "shear" else None
-        self._hist = []  # (φ, u, Δt) of the last two accepted steps, newest last
+        self._hist = []  # (φ, c, u, Δt) of the last two accepted steps, newest last
         self.accepted = self.rejected = 0
         self._warned = False
         self._untested = False  # the next step follows a reset: accepted without an estimate, at UNTESTED_DT
@@ -131,7 +138,7 @@ class StepControl:
         """φ was changed between steps by delta_phi (owned dofs; the tail reinitialization):
         add it to the history too, so that the predictor sees the steps' own changes only,
         and take the next step untested (module docstring, "After a reset")."""
-        self._hist = [(phi + delta_phi, u, dt) for phi, u, dt in self._hist]
+        self._hist = [(phi + delta_phi, c, u, dt) for phi, c, u, dt in self._hist]
         # not twice in a row: with Δt/2 ≥ reinit_every every step would be untested
         self._untested = len(self._hist) == 2 and not self._reseeded
         if self._untested:
@@ -143,17 +150,21 @@ class StepControl:
 
     def _owned(self):
         s = self.state
-        return s.phi.x.array[:s.V.dofmap.index_map.size_local], \
+        n = s.V.dofmap.index_map.size_local
+        return s.phi.x.array[:n], s.c.x.array[:n], \
             s.u.x.array[:s.Vu.dofmap.index_map.size_local * s.Vu.dofmap.index_map_bs]
 
     def error(self, dt: float) -> float | None:
         """The normalized error estimate of the step just taken; None without two earlier states."""
         if len(self._hist) < 2:
             return None
-        (phi_nm, u_nm, _), (phi_n, u_n, dt_old) = self._hist
+        (phi_nm, c_nm, u_nm, _), (phi_n, c_n, u_n, dt_old) = self._hist
         w, r = dt / (dt + dt_old), dt / dt_old
-        phi, u = self._owned()
+        phi, c, u = self._owned()
         err = self._norm(w * (phi - phi_n - r * (phi_n - phi_nm))) / self.tol
+        if c_nm is not None and c_n is not None:
+            self.last_c_error = self._norm((1.0 - phi**2) ** 2 * w * (c - c_n - r * (c_n - c_nm))) / self.tol
+            err = max(err, self.last_c_error)
         U = max(self.U, self._norm(u))
         if u_nm is not None and U > 0:
             self.last_u_error = self._norm(w * (u - u_n - r * (u_n - u_nm))) / U / self.tol
@@ -166,16 +177,17 @@ class StepControl:
         and, before it, that state moved back by Δt along the slope of the last step
         before the reset, so the next estimate sees neither the reset nor the relaxation
         it set off (module docstring)."""
-        (phi_a, u_a, _), (phi_b, u_b, dt_b) = self._hist
-        phi, u = self._owned()
+        (phi_a, c_a, u_a, _), (phi_b, c_b, u_b, dt_b) = self._hist
+        phi, c, u = self._owned()
         r = dt / dt_b
         back_u = None if u_a is None or u_b is None else u - r * (u_b - u_a)
-        self._hist = [(phi - r * (phi_b - phi_a), back_u, dt_b), (phi.copy(), u.copy(), dt)]
+        back_c = None if c_a is None or c_b is None else c - r * (c_b - c_a)
+        self._hist = [(phi - r * (phi_b - phi_a), back_c, back_u, dt_b), (phi.copy(), c.copy(), u.copy(), dt)]
         self._untested, self._reseeded, self._resume_dt = False, True, None
 
     def _remember(self, dt: float, solved_u: bool) -> None:
-        phi, u = self._owned()
-        self._hist = (self._hist + [(phi.copy(), u.copy() if solved_u else None, dt)])[-2:]
+        phi, c, u = self._owned()
+        self._hist = (self._hist + [(phi.copy(), c.copy(), u.copy() if solved_u else None, dt)])[-2:]
 
     def start(self) -> None:
         """Start (or restart after re-meshing) the estimate: the history begins with the
@@ -247,16 +259,16 @@ class StepControl:
     def state_dict(self) -> dict:
         """What a checkpoint keeps of the controller (JSON): Δt of the next step, the counters,
         the last u error and, per predictor-history entry, its Δt and whether it has a solved
-        u. The entries' φ and u arrays are :meth:`history_functions`."""
+        u and a c. The entries' φ, c and u arrays are :meth:`history_functions`."""
         return {"auto": bool(self.auto), "dt": float(self.dt), "accepted": int(self.accepted),
                 "rejected": int(self.rejected), "last_u_error": float(self.last_u_error),
                 "warned": bool(getattr(self, "_warned", False)), "untested": bool(self._untested),
                 "reseeded": bool(self._reseeded), "resume_dt": self._resume_dt,
-                "hist": [{"dt": float(dt), "u": u is not None} for _, u, dt in self._hist]}
+                "hist": [{"dt": float(dt), "u": u is not None, "c": c is not None} for _, c, u, dt in self._hist]}
 
     def history_functions(self) -> dict:
         """The predictor history (owned dofs of the current partition) as Functions on the
-        State's V and Vu, named ``control_phi_<i>`` / ``control_u_<i>``: stored with the
+        State's V and Vu, named ``control_phi_<i>`` / ``control_c_<i>`` / ``control_u_<i>``: stored with the
         checkpoint, they make the error estimate after a resume the unbroken run's, on any
         number of ranks. Empty with a fixed Δt (no estimate)."""
         if not self.auto:
@@ -264,8 +276,8 @@ class StepControl:
         from dolfinx import fem
 
         s, out = self.state, {}
-        for i, (phi, u, _) in enumerate(self._hist):
-            for name, arr, V in (("phi", phi, s.V), ("u", u, s.Vu)):
+        for i, (phi, c, u, _) in enumerate(self._hist):
+            for name, arr, V in (("phi", phi, s.V), ("c", c, s.V), ("u", u, s.Vu)):
                 if arr is None:
                     continue
                 f = fem.Function(V, name=f"control_{name}_{i}")
@@ -277,7 +289,9 @@ class StepControl:
     def load_state_dict(self, d: dict, functions: dict | None = None) -> None:
         """Take back :meth:`state_dict` (and :meth:`history_functions`, on the current State's
         spaces). Without the history functions (or a fixed Δt) the estimate restarts from the
-        current State as after a re-mesh: the first two steps are then accepted untested."""
+        current State as after a re-mesh: the first two steps are then accepted untested.
+        A checkpoint without ``control_c_<i>`` (written before c was in the estimate) restores
+        φ and u; c joins the estimate once two new steps are in the history."""
         self.dt = float(d["dt"])
         self.accepted, self.rejected = int(d["accepted"]), int(d["rejected"])
         self.last_u_error = float(d.get("last_u_error", float("nan")))
@@ -289,12 +303,14 @@ class StepControl:
         hist = []
         for i, e in enumerate(d.get("hist", [])):
             f_phi, f_u = functions.get(f"control_phi_{i}"), functions.get(f"control_u_{i}")
-            if f_phi is None or (e["u"] and f_u is None):
+            f_c = functions.get(f"control_c_{i}") if e.get("c", False) else None
+            if f_phi is None or (e["u"] and f_u is None) or (e.get("c", False) and f_c is None):
                 hist = None
                 break
             n_phi = self.state.V.dofmap.index_map.size_local
             im = self.state.Vu.dofmap.index_map
             hist.append((f_phi.x.array[:n_phi].copy(),
+                         f_c.x.array[:n_phi].copy() if f_c is not None else None,
                          f_u.x.array[: im.size_local * self.state.Vu.dofmap.index_map_bs].copy() if e["u"] else None,
                          float(e["dt"])))
         if hist is None or not hist:

@@ -186,6 +186,51 @@ def test_rejected_step_leaves_no_trace():
     step.destroy()
 
 
+def test_error_estimate_reads_c_on_the_membrane_only():
+    """φ held and c moving (a domain carried along a membrane that keeps its shape): the
+    estimate must see c, weighted by (1 − φ²)² as the stop test. Three steps of a steady
+    motion of c (backward Euler exact, estimate 0); then a jump of 50 × tol in c only where
+    |φ| > 0.999 (weight < 4·10⁻⁶): accepted; then the same jump where the weight is > 0.5:
+    rejected, with the estimate Δt/(Δt + Δt_old) max|(1 − φ²)² jump| / tol, and the State
+    restored. (With φ alone in the estimate every one of these steps reads 0.)"""
+    from femvesicle.solvers import Record
+
+    cfg, st, _ = setup(COARSE + ["time.dt='auto'", "physics.flow='shear'"])
+    ctrl = StepControl(st, cfg)
+    ctrl.start()
+    n = st.V.dofmap.index_map.size_local
+    X = st.V.tabulate_dof_coordinates()
+    weight = (1.0 - st.phi.x.array**2) ** 2
+    on, off = weight > 0.5, np.abs(st.phi.x.array) > 0.999
+    assert COMM.allreduce(int(on[:n].sum())) > 0 and COMM.allreduce(int(off[:n].sum())) > 0
+    rate = 1e-2 * (1.0 + X[:, 0])
+
+    class Carried:
+        jump = None
+
+        def advance(self, dt):
+            st.c.x.array[:] += dt * rate + (self.jump if self.jump is not None else 0.0)
+            self.jump = None
+            return Record()
+
+    stepper, dt = Carried(), 0.01
+    for _ in range(3):
+        assert ctrl.attempt(stepper, dt)[1] is None
+        dt = ctrl.dt
+    assert ctrl.last_c_error < 1e-9
+    stepper.jump = np.where(off, 50 * cfg.time.tol, 0.0)
+    assert ctrl.attempt(stepper, dt)[1] is None and ctrl.last_c_error < 1e-3
+    dt_old, dt = dt, ctrl.dt
+    before = st.c.x.array.copy()
+    jump = np.where(on, 50 * cfg.time.tol, 0.0)
+    stepper.jump = jump
+    rec, reason = ctrl.attempt(stepper, dt)
+    expected = dt / (dt + dt_old) * COMM.allreduce(float((weight * jump)[:n].max()), op=MPI.MAX) / cfg.time.tol
+    assert rec is None and "error estimate" in reason
+    assert ctrl.last_c_error == pytest.approx(expected, rel=1e-9) and expected > 10
+    assert np.array_equal(st.c.x.array, before)
+
+
 def test_diverging_newton_stops_before_a_meaningless_factorization():
     """The library defaults at ε = h = 0.05, first step from the profile (docs/implicit.md,
     "Known failure"): Newton's updates go 8.9e-3, 0.71, 0.34, 0.37, 0.16, 3.8, 19, 4.6e3 and
