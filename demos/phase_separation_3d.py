@@ -19,6 +19,7 @@
 from __future__ import annotations
 
 import argparse
+import csv
 import os
 import sys
 import time
@@ -69,6 +70,10 @@ def patterns(preset: dict, out: Path, comm, n_steps: int, dt, which=(12, 6)) -> 
         rows, _ = run_one(cfg, {}, comm, n_steps=n_steps, dt=dt, snapshot=snapshot)
         result[n_dom] = rows
         if comm.rank == 0:
+            with open(out / f"pattern_{n_dom}.csv", "w", newline="") as fh:  # the counts at every step
+                w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+                w.writeheader()
+                w.writerows(rows)
             r0, r = rows[0], rows[-1]
             print(f"  pattern {n_dom} (a_lo = {a_lo}): n_lo {r0['n_lo']} -> {r['n_lo']}, "
                   f"n_ld {r0['n_ld']} -> {r['n_ld']} at t = {r['t']:.3g} (band count: n_lo {r0['n_lo_band']} -> "
