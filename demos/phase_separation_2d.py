@@ -165,7 +165,7 @@ def write_outputs(out: Path, dim: int, results: dict, comm=MPI.COMM_WORLD, tag: 
             for k in range(t.size):
                 w.writerow([f"{t[k]:.6g}", int(nmin[k]), f"{nmean[k]:.4g}", int(nmax[k]), f"{pmin[k]:.6g}",
                             f"{pmean[k]:.6g}", f"{pmax[k]:.6g}", f"{nlo[k]:.4g}", f"{area[k]:.6g}",
-                        f"{nld_band[k]:.4g}"])
+                            f"{nld_band[k]:.4g}"])
         for ax, (lo, mid, hi, name) in zip(axes[:, j], [(nmin, nmean, nmax, "number of l_d domains"),
                                                         (pmin, pmean, pmax, "total perimeter ∫ζ_φζ_c")]):
             ax.plot(t[1:], mid[1:], "b-", label="mean")

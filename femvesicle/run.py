@@ -492,10 +492,10 @@ class _Run:
         """Reset the tails of φ (interface.reinit_every, femvesicle/reinit.py)."""
         from femvesicle.reinit import reinitialize_tails
         n = self.state.V.dofmap.index_map.size_local
-        before = self.state.phi.x.array.copy()
+        before, c_before = self.state.phi.x.array.copy(), self.state.c.x.array.copy()
         res = reinitialize_tails(self.state, self.cfg)
         delta = self.state.phi.x.array - before
-        self.control.shift(delta[:n])
+        self.control.shift(delta[:n], (self.state.c.x.array - c_before)[:n])
         if hasattr(self.steps, "shift_phi"):  # the coupled step's first-iterate predictor too
             self.steps.shift_phi(delta)
         logger.info("reinit at t = %g: max |Δφ| %.3e", self.state.t, res["max_change"])

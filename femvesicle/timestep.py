@@ -134,11 +134,13 @@ class StepControl:
         self._hist = []
         self.start()
 
-    def shift(self, delta_phi) -> None:
-        """φ was changed between steps by delta_phi (owned dofs; the tail reinitialization):
-        add it to the history too, so that the predictor sees the steps' own changes only,
-        and take the next step untested (module docstring, "After a reset")."""
-        self._hist = [(phi + delta_phi, c, u, dt) for phi, c, u, dt in self._hist]
+    def shift(self, delta_phi, delta_c=None) -> None:
+        """φ (and c) were changed between steps by delta_phi (delta_c) (owned dofs; the tail
+        reinitialization, whose conservation fix moves c): add them to the history too, so
+        that the predictor sees the steps' own changes only, and take the next step untested
+        (module docstring, "After a reset")."""
+        dc = 0.0 if delta_c is None else delta_c
+        self._hist = [(phi + delta_phi, None if c is None else c + dc, u, dt) for phi, c, u, dt in self._hist]
         # not twice in a row: with Δt/2 ≥ reinit_every every step would be untested
         self._untested = len(self._hist) == 2 and not self._reseeded
         if self._untested:
