@@ -49,14 +49,15 @@ SCHUR_AMG = {"ksp_type": "preonly", "pc_fieldsplit_type": "schur", "pc_fieldspli
 
 
 def first_jacobian(comm, dim: int, h: float, eps: float, dt: float, Ca: float | None = None,
-                   boundary: str = "walls_periodic"):
+                   boundary: str = "walls_periodic", velocity_degree: int = 2):
     """The shear box of this benchmark (``boundary``, implicit coupling; 3D: the small box
     of tests/test_coupled.py) with the first Newton Jacobian and residual assembled at Δt = dt
-    from the initial state. Returns (cfg, step); the system is ``step.system`` (A, b)."""
+    from the initial state (u in P``velocity_degree``, mesh.velocity_degree). Returns (cfg, step); the system is ``step.system`` (A, b)."""
     over = [f"mesh.h_membrane={h}", f"interface.eps_phi={eps}", f"interface.eps_c={eps}"]
     over += (["mesh.dim=3", "mesh.half_lengths=[1.2, 1.0, 1.0]", "vesicle.axes=[0.6, 0.45, 0.45]",
               f"mesh.h_bulk={max(0.5, 2 * h)}", "mesh.band_width=0.25"] if dim == 3 else ["mesh.h_bulk=0.25"])
-    over += ["solver.coupling='implicit'", "physics.flow='shear'", f"physics.boundary='{boundary}'"]
+    over += ["solver.coupling='implicit'", "physics.flow='shear'", f"physics.boundary='{boundary}'",
+             f"mesh.velocity_degree={velocity_degree}"]
     if Ca is not None:
         over.append(f"physics.Ca={Ca}")
     cfg = config.load(overrides=over)

@@ -2,7 +2,8 @@
 (docs/implicit.md, "The whole coupled system by multigrid", issue 12).
 
     .venv/bin/python benchmarks/coupled_mg.py [--dim 2|3] [--h H ...] [--eps EPS] [--dt DT]
-        [--Ca CA] [--boundary box_shear|walls_periodic] [--direct] [--opts "k=v ..."]
+        [--Ca CA] [--boundary box_shear|walls_periodic] [--direct] [--velocity-degree 1|2]
+        [--opts "k=v ..."]
 
 For each h: the first Newton Jacobian on the shear box of benchmarks/coupled_blocks.py
 (3D: its small box, h_bulk = max(0.5, 2h)) solved once with FGMRES (rtol 10⁻¹⁰) and CoupledMG
@@ -54,6 +55,8 @@ def main() -> None:
     ap.add_argument("--Ca", type=float, default=None)
     ap.add_argument("--boundary", default="walls_periodic")
     ap.add_argument("--direct", action="store_true", help="also solve by MUMPS and compare")
+    ap.add_argument("--velocity-degree", type=int, choices=(1, 2), default=2,
+                    help="mesh.velocity_degree: 2 Taylor–Hood, 1 stabilized P1–P1")
     ap.add_argument("--opts", default="", help="extra PETSc options, 'key=value ...' (no leading -)")
     a = ap.parse_args()
     comm = MPI.COMM_WORLD
@@ -67,7 +70,8 @@ def main() -> None:
         opts[k] = v
     eps = a.eps or (0.05 if a.dim == 2 else 0.125)
     for h in a.h or [0.05 if a.dim == 2 else 0.25]:
-        cfg, step = first_jacobian(comm, a.dim, h, eps, a.dt, a.Ca, boundary=a.boundary)
+        cfg, step = first_jacobian(comm, a.dim, h, eps, a.dt, a.Ca, boundary=a.boundary,
+                                   velocity_degree=a.velocity_degree)
         A, b = step.system.A, step.system.b
         t0 = time.perf_counter()
         mg = precond.CoupledMG(step.space, FIELDS.index("p"), "cmg_hierarchy_")

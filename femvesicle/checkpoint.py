@@ -920,10 +920,10 @@ def _fill(rd: _Reader, V, group: str, funcs: list) -> None:
         c += bs
 
 
-def restore_state(path, comm=MPI.COMM_WORLD, degree: int | None = None):
+def restore_state(path, comm=MPI.COMM_WORLD, degree: int | None = None, velocity_degree: int | None = None):
     """The State stored in checkpoint ``path``, rebuilt on its own mesh on ``comm`` (any
-    number of ranks), with t, step and S0 set.  ``degree`` (mesh.degree of the run) must
-    match the stored one when given.  Returns (State, meta, extra): meta the dict given to
+    number of ranks), with t, step and S0 set.  ``degree`` and ``velocity_degree``
+    (mesh.degree, mesh.velocity_degree of the run) must match the stored ones when given.  Returns (State, meta, extra): meta the dict given to
     write_checkpoint, extra the named Functions (on State.V / Vp / Vu when their element
     matches, else on a new Lagrange space).  ``state.extras["checkpoint"]`` holds the path,
     step, t and the number of ranks it was written on.  Collective."""
@@ -937,9 +937,13 @@ def restore_state(path, comm=MPI.COMM_WORLD, degree: int | None = None):
         missing = [n for n in STATE_FIELDS if n not in fields]
         if missing:
             raise CheckpointCorrupt(f"{rd.label}: State fields missing: {', '.join(missing)}")
+        stored_u = int(fields["u"]["degree"])
+        if velocity_degree is not None and int(velocity_degree) != stored_u:
+            raise CheckpointError(f"{rd.label}: written with mesh.velocity_degree = {stored_u}, "
+                                  f"asked for {velocity_degree}")
         mesh, ft = _read_mesh(rd)
-        state = State.on_mesh(mesh, ft, stored)
-        spaces = {(stored, 1): state.V, (1, 1): state.Vp, (2, mesh.geometry.dim): state.Vu}
+        state = State.on_mesh(mesh, ft, stored, stored_u)
+        spaces = {(stored, 1): state.V, (1, 1): state.Vp, (stored_u, mesh.geometry.dim): state.Vu}
         extra = {}
         todo = {}  # (id(V), group) -> (V, [(name, f)])
         for name, d in sorted(fields.items()):
@@ -980,20 +984,20 @@ def checkpoint_info(path, comm=MPI.COMM_WORLD) -> dict:
 
 
 def load_latest(folder, comm=MPI.COMM_WORLD, degree: int | None = None,
-                quarantine: bool = True) -> Restored | None:
+                quarantine: bool = True, velocity_degree: int | None = None) -> Restored | None:
     """Restore the newest checkpoint in ``folder`` that verifies; None when there is none.
 
     A newer checkpoint that is corrupt (:class:`CheckpointCorrupt`: truncated, checksum
     mismatch, incomplete, ...) is logged with the reason and, with ``quarantine``, renamed
     to ``<name>.corrupt`` (rank 0) so it leaves the rotation; then the previous one is
-    tried.  Other errors (a ``degree`` that does not match, an unknown format version, a
+    tried.  Other errors (a ``degree`` or ``velocity_degree`` that does not match, an unknown format version, a
     permission error) are raised at once.  Raises CheckpointCorrupt listing every reason
     when all are corrupt.  Returns Restored(state, meta, extra, path, skipped).  Collective."""
     cps = comm.bcast(list_checkpoints(folder) if comm.rank == 0 else None, root=0)
     skipped = []
     for path in reversed(cps):
         try:
-            state, meta, extra = restore_state(path, comm, degree)
+            state, meta, extra = restore_state(path, comm, degree, velocity_degree)
         except CheckpointCorrupt as e:
             skipped.append((path, str(e)))
             if comm.rank == 0:

@@ -57,8 +57,13 @@ class MeshConfig:
                             "and φ = tanh ψ (the tanh profile is nearly linear in ψ; 5–30× smaller E_bend jump after "
                             "a re-mesh); nodal: φ itself (docs/adaptivity.md)", choices=("profile", "nodal"))
     degree: int = key(1, "Lagrange degree of φ, ω, g, c, ω_c, λ (the membrane and composition systems); p stays P1 "
-                      "and u P2 (Taylor–Hood). 2 makes the discrete curvature ω converge on unstructured meshes "
+                      "and u is P<velocity_degree>. 2 makes the discrete curvature ω converge on unstructured meshes "
                       "(docs/choices.md); XDMF output holds P1 interpolants", choices=(1, 2))
+    velocity_degree: int = key(2, "Lagrange degree of u. 2: Taylor–Hood P2–P1; 1: equal-order P1–P1 with the "
+                               "Brezzi–Pitkäranta pressure stabilization (forms/coupled.py; solver.coupling = "
+                               "\"implicit\" only): 1.6× cheaper steps in 2D, 5× cheaper factorizations in 3D, θ within "
+                               "0.12° of Taylor–Hood's in tank treading and shear_2d (docs/implicit.md, \"The P1–P1 velocity\")",
+                               choices=(1, 2))
 
 
 @dataclass(frozen=True)
@@ -429,6 +434,9 @@ def validate(cfg: Config) -> None:
                f"does not fit the box: needs [{lo:.3g}, {hi:.3g}] inside "
                f"[-{m.half_lengths[k]}, {m.half_lengths[k]}] (mesh.half_lengths[{k}])")
 
+    _check(m.velocity_degree == 2 or cfg.solver.coupling == "implicit",
+           f"mesh.velocity_degree = 1 needs solver.coupling = \"implicit\" (got {cfg.solver.coupling!r}): the split "
+           "scheme's projection step is written for Taylor–Hood")
     if c.init in ("random", "caps", "domains"):
         _check(0.0 < c.a_ld < 1.0, f"composition.a_ld = {c.a_ld} must be in (0, 1) for init = {c.init!r}")
     t = cfg.time

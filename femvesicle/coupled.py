@@ -192,7 +192,7 @@ class ImplicitCoupled:
         self.state, self.cfg = state, cfg
         p, i = cfg.physics, cfg.interface
         mesh, dim = state.mesh, state.dim
-        self.W = W = fem.FunctionSpace(mesh, forms.mixed_element(mesh, state.degree))
+        self.W = W = fem.FunctionSpace(mesh, forms.mixed_element(mesh, state.degree, state.velocity_degree))
         box = Box.of(mesh)
         V0, _ = W.sub(0).collapse()
         self.u_wall = fem.Function(V0, name="u_wall")
@@ -425,7 +425,7 @@ class ImplicitCoupled:
         X, G = [], []  # iterates (w, τ_S) and their updates, newest last
         best, best_x, since, column, changes = np.inf, None, 0, False, []
         newton, newton_its = False, 0  # after a divergence: Newton (a Jacobian at every iterate) for the rest of the step
-        since_fresh = False  # the kept Jacobian was assembled in this step, at the first iterate since
+        x_start = np.append(self.w.x.array, tau_S)  # where a divergence goes on by Newton from
         for k in range(n_max):
             if refresh:
                 if best_x is not None:  # restart from the best iterate
@@ -434,7 +434,6 @@ class ImplicitCoupled:
                 sys.assemble_matrix()  # a new matrix state: the next solve refactors (preonly)
                 self._jac_dt, self.refreshes = dt, self.refreshes + 1
                 X, G, best, best_x, since, column, refresh, changes = [], [], np.inf, None, 0, False, False, []
-                since_fresh = True
             self.tau.value = tau_pen + tau_S
             sys.assemble_rhs()
             d_tau = 0.0
@@ -465,19 +464,19 @@ class ImplicitCoupled:
                 refresh = True
                 continue
             if change < best:
-                best, best_x, best_g = change, x.copy(), g.copy()
+                best, best_x = change, x.copy()
             since += 1
             changes.append(change)
             stalled = since >= ANDERSON_REFRESH and change > 0.5 * changes[-5]
             if change > ANDERSON_DIVERGED * best:
                 # diverged: restarting from the best iterate with its own Jacobian would
                 # repeat the same iterates (measured: the first step of a quiescent run at
-                # Ca = 0.01, Δt = 0.05, three iterates over and over); go on by Newton. When
-                # the best is where the kept Jacobian was assembled, its update was a Newton
-                # step already: take it.
+                # Ca = 0.01, Δt = 0.05, three iterates over and over); go on by Newton, from
+                # the step's first iterate: from the best one Newton diverged too (P1
+                # velocity, Ca = 0.01, Δt = 0.01: 2.9e-2 → 9.4e-2 → 145), from the first it
+                # converged as solver.coupled = "direct" does.
                 newton = True
-                if best == changes[0] and since_fresh:
-                    best_x = best_x + best_g
+                best_x = x_start
             if stalled or since >= ANDERSON_REFRESH_MAX or newton:
                 refresh = True
                 continue

@@ -229,7 +229,7 @@ def set_reference_area(state: State, cfg) -> None:
 def initial_state(mesh, facet_tags, cfg) -> State:
     """State at t = 0 with fields of degree ``cfg.mesh.degree``: φ, ω (analytic
     profile, ``set_omega``), c, S₀ = ∫ζ_φ; velocity and the rest zero."""
-    state = State.on_mesh(mesh, facet_tags, degree=cfg.mesh.degree)
+    state = State.on_mesh(mesh, facet_tags, degree=cfg.mesh.degree, velocity_degree=cfg.mesh.velocity_degree)
     set_phi(state, cfg)
     set_omega(state, cfg)
     set_c(state, cfg)

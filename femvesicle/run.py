@@ -239,7 +239,7 @@ def resume(run_dir: str | Path, overrides=(), quiet: bool = False, comm=MPI.COMM
         raise OutputError(f"--resume {out}: no checkpoint in {ck_dir} (set output.checkpoint_every; a run "
                           f"stopped by a signal or a solver failure writes one anyway)")
     setup_logging(comm, quiet, out / "run.log" if comm.rank == 0 else None)
-    restored = load_latest(ck_dir, comm, degree=cfg.mesh.degree)
+    restored = load_latest(ck_dir, comm, degree=cfg.mesh.degree, velocity_degree=cfg.mesh.velocity_degree)
     meta = restored.meta
     ck_cfg = _config.from_dict(tomllib.loads(meta["config"]))
     _, bad = config_changes(ck_cfg, cfg)

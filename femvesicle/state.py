@@ -49,14 +49,16 @@ class State:
             self.Vp = self.p.function_space
 
     @classmethod
-    def on_mesh(cls, mesh, facet_tags=None, degree: int = 1) -> "State":
+    def on_mesh(cls, mesh, facet_tags=None, degree: int = 1, velocity_degree: int = 2) -> "State":
         """All fields zero on ``mesh``: phi, omega, g, c, omega_c, lam in P``degree``
-        (``V``), p in P1 (``Vp``, which *is* ``V`` for degree 1), u in P2 vector (``Vu``)."""
-        if degree not in (1, 2):
-            raise ValueError(f"State.on_mesh: degree = {degree} must be 1 or 2")
+        (``V``), p in P1 (``Vp``, which *is* ``V`` for degree 1), u in P``velocity_degree``
+        vector (``Vu``: P2, Taylor–Hood, or P1, mesh.velocity_degree)."""
+        for name, d in (("degree", degree), ("velocity_degree", velocity_degree)):
+            if d not in (1, 2):
+                raise ValueError(f"State.on_mesh: {name} = {d} must be 1 or 2")
         V = fem.FunctionSpace(mesh, ("Lagrange", degree))
         Vp = V if degree == 1 else fem.FunctionSpace(mesh, ("Lagrange", 1))
-        Vu = fem.VectorFunctionSpace(mesh, ("Lagrange", 2))
+        Vu = fem.VectorFunctionSpace(mesh, ("Lagrange", velocity_degree))
         fs = {n: fem.Function(V, name=n) for n in PHASE_FIELDS}
         p = fem.Function(Vp, name="p")
         u = fem.Function(Vu, name="u")
@@ -66,6 +68,11 @@ class State:
     def degree(self) -> int:
         """Lagrange degree of V (the phase-field fields)."""
         return self.V.ufl_element().degree()
+
+    @property
+    def velocity_degree(self) -> int:
+        """Lagrange degree of Vu (2: Taylor–Hood; 1: stabilized P1–P1)."""
+        return self.Vu.ufl_element().degree()
 
     @property
     def comm(self):

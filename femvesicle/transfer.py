@@ -440,7 +440,7 @@ def transfer_state(state: State, new_mesh, new_facet_tags, cfg, restore: bool = 
     eps = cfg.interface.eps_phi
     t0 = time.perf_counter()
     before = conserved(state, eps)
-    new = State.on_mesh(new_mesh, new_facet_tags)
+    new = State.on_mesh(new_mesh, new_facet_tags, velocity_degree=state.velocity_degree)
     if phi_transfer not in PHI_TRANSFERS:
         raise ValueError(f"phi_transfer = {phi_transfer!r} must be one of {', '.join(PHI_TRANSFERS)}")
     names = [n for n in SCALARS if not (n == "phi" and phi_transfer == "profile")]

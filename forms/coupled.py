@@ -1,7 +1,8 @@
 """The implicitly coupled membrane–flow–composition step (solver.coupling = "implicit", docs/implicit.md).
 
 Backward Euler in (u, p, φ, ω, g, λ, c, ω_c, b̃)ⁿ⁺¹ on P2ᵈ × P1 × Pk⁷ (Taylor–Hood for
-u, p; k = mesh.degree), solved as one nonlinear system per step by Newton's method
+u, p; k = mesh.degree; with mesh.velocity_degree = 1 the equal-order P1ᵈ × P1, stabilized
+below), solved as one nonlinear system per step by Newton's method
 with the exact Jacobian (``ufl.derivative`` of ``coupled_residual``). Only the
 advection ∇·(uⁿ⊗uⁿ), the penalty tension τ_pen, and (as in the paper's Step 2) the
 mobility m(cⁿ), κ'(cⁿ), σ'(cⁿ) and the Taylor expansion of f'(c) about cⁿ (or its stabilized
@@ -9,7 +10,7 @@ form, interface.c_well) are from tⁿ.
 The momentum equation is multiplied by Re (viscous units: p̂ = Re p, λ̂ = Re λ):
 
     Re (u − uⁿ)/Δt + Re ∇·(uⁿ⊗uⁿ) = ∇·(μ(φ)D(u)) − ∇p̂ + ∇·(ζ(φ)P(φ)λ̂) − φ∇g − ζ(φ)c∇ω_c
-    ∇·u = 0
+    ∇·u = 0                    (P1–P1: ∇·u = ∇·(β h_K²/μ(φⁿ) ∇p̂), Brezzi–Pitkäranta)
     (φ − φⁿ)/Δt + ∇·(φu) = (1/Pe) ∇·(m(φ)∇g)
     ω = η (f'(φ)/ε − εΔφ)
     g = (b̃ + τ) ω + δE_bend/δφ − η ε ∇b̃·∇φ        (as Step 1, at φ = φⁿ⁺¹)
@@ -35,7 +36,9 @@ T(u; ψ) = ∫∇·(φu)ψ (the φ transport; −T(v; g) = −∫φ∇g·v up to
 paper's g∇φ) and K(u; q) = −∫ζ(φ)c u·∇q (the c transport, ∇·(ζcu) by parts; −K(v; ω_c)
 = ∫ζc∇ω_c·v, the composition force). Testing the φ row with g, the c row with ω_c and
 the momentum with Δt·u cancels them exactly, at the same iterate, whatever Δt (the
-discrete energy law in docs/implicit.md). The λ̂ row is the transpose of λ̂'s momentum
+discrete energy law in docs/implicit.md). The P1–P1 stabilization keeps that law: testing
+the continuity row with p̂ turns −∫p̂∇·u into +∫β h_K²/μ |∇p̂|² ≥ 0, one more dissipation
+(docs/implicit.md, "The P1–P1 velocity"). The λ̂ row is the transpose of λ̂'s momentum
 term minus C = ξε²∫φ²∇λ̂·∇w, so λ̂ only dissipates (∫ζPλ̂:∇u = λ̂ᵀCλ̂ ≥ 0). ∫φ is
 conserved exactly (ψ = 1: ∫∇·(φu) = ∮φu·n = 0 on walls and periodic faces), ∫ζ(φ)c
 at convergence (q_c = 1 in the c row; ζ(φ)c is not linear, so each Newton update keeps
@@ -45,7 +48,7 @@ Weak residual, tests (v, q, ψ, χ, r, w, q_c, v_c, s_b), v = 0 on Dirichlet wal
 interface.delta_zeta as in forms/composition.py::
 
     ∫ Re (u − uⁿ)·v/Δt − Re (uⁿ⊗uⁿ):∇v + μ D(u):D(v) − p̂ ∇·v + λ̂ ζ P:∇v − ∇·(φv) g
-        + ζ c ∇ω_c·v − q ∇·u
+        + ζ c ∇ω_c·v − q ∇·u  [− β h_K²/μ(φⁿ) ∇p̂·∇q, P1–P1]
     + ∫ (φ − φⁿ) ψ + Δt ∇·(φu) ψ + Δt/Pe m(φ) ∇g·∇ψ  [− box_shear inflow]
     + ∫ ω χ − η (f'(φ) χ/ε + ε ∇φ·∇χ)
     + ∫ g r − (b̃ + τ) ω r − bending_variation(φ; ω, c, r) + η ε ∇b̃·∇φ r
@@ -66,13 +69,32 @@ from femvesicle.forms.membrane import b_expression, bending_variation, inflow_co
 #: The unknowns, in the order of the mixed space (and of the fieldsplit names).
 FIELDS = ("u", "p", "phi", "omega", "g", "lam", "c", "omega_c", "b")
 
+#: β of the Brezzi–Pitkäranta term β h_K²/μ(φⁿ) ∫∇p̂·∇q (P1–P1 velocity only), h_K the cell
+#: diameter. Small, because p̂ carries the layer ∇(φg) of the force −φ∇g and the term acts on
+#: it: at 0.001 θ(t) is within 0.12° of Taylor–Hood's, at 0.1–0.4 up to 0.5° off
+#: (docs/implicit.md, "The P1–P1 velocity"). Editable here.
+PRESSURE_STABILIZATION = 0.001
 
-def mixed_element(mesh, degree: int = 1) -> ufl.MixedElement:
-    """P2ᵈ × P1 × Pk⁷ for (u, p, φ, ω, g, λ, c, ω_c, b̃), k = degree."""
+
+def mixed_element(mesh, degree: int = 1, velocity_degree: int = 2) -> ufl.MixedElement:
+    """Pmᵈ × P1 × Pk⁷ for (u, p, φ, ω, g, λ, c, ω_c, b̃), k = degree, m = velocity_degree
+    (2: Taylor–Hood; 1: equal order, stabilized in ``coupled_residual``)."""
     cell = mesh.ufl_cell()
     Pk = ufl.FiniteElement("Lagrange", cell, degree)
-    return ufl.MixedElement([ufl.VectorElement("Lagrange", cell, 2), ufl.FiniteElement("Lagrange", cell, 1),
-                             Pk, Pk, Pk, Pk, Pk, Pk, Pk])
+    return ufl.MixedElement([ufl.VectorElement("Lagrange", cell, velocity_degree),
+                             ufl.FiniteElement("Lagrange", cell, 1), Pk, Pk, Pk, Pk, Pk, Pk, Pk])
+
+
+def pressure_stabilization(p, q, phi, mu_ratio, mesh, beta: float | None = None):
+    """β h_K²/μ(φ) ∇p̂·∇q: the Brezzi–Pitkäranta term of the equal-order P1–P1 pair (φ = φⁿ
+    in the step: with a constant μ ratio the φ-derivative of 1/μ(φ) is a literal FFCx 0.5
+    cannot compile, and the weight needs no Newton update). It
+    enters the continuity row with a minus sign (∇·u = ∇·(β h_K²/μ ∇p̂)), so the p̂ block is
+    negative semidefinite and, tested with p̂, it is a dissipation. It is consistent only to
+    O(h²) (the exact p̂ does not satisfy it); the momentum rows are untouched."""
+    h = ufl.CellDiameter(mesh)
+    beta = PRESSURE_STABILIZATION if beta is None else beta
+    return beta * h**2 / E.mu(phi, mu_ratio) * ufl.inner(ufl.grad(p), ufl.grad(q))
 
 
 def transport(phi, u, psi):
@@ -141,6 +163,8 @@ def coupled_residual(W, w, s, tau, dt, phys, eps, eps_c, delta, qdeg: int | None
           + lam * z * inner(Pn, grad(v)) - transport(phi, v, g) - surface_transport(z, c, v, om_c)
           - q * div(u)
           + z * inner(Pn, grad(u)) * wl - phys.xi * eps**2 * phi**2 * inner(grad(lam), grad(wl))) * dx
+    if W.sub(0).ufl_element().degree() == 1:  # equal order: not inf-sup stable without it
+        F -= pressure_stabilization(p, q, s.phi, phys.mu_ratio, mesh) * dx
     # composition (the c row times Δt), as Step 2 (forms/composition.py) at the iterate
     a_mu, L_mu = chemical_potential(c, s.c, om, z, vc, phys, eps, eps_c, delta, c_well=c_well)
     F += (z * c - E.zeta(s.phi, eps) * s.c) * qc * dx_t

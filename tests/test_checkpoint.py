@@ -37,9 +37,9 @@ def gmsh_state(comm, dim, degree):
     return fill(State.on_mesh(mesh, ft, degree))
 
 
-def rect_state(comm, degree=1, n=8):
+def rect_state(comm, degree=1, n=8, velocity_degree=2):
     mesh = dolfinx.mesh.create_rectangle(comm, [np.array([-1.0, -1.0]), np.array([1.0, 1.0])], [n, n])
-    return fill(State.on_mesh(mesh, None, degree))
+    return fill(State.on_mesh(mesh, None, degree, velocity_degree))
 
 
 def fill(st, seed=0.0):
@@ -373,6 +373,22 @@ def test_bad_arguments(shared_tmp):
     with pytest.raises(CheckpointError, match="mesh.degree = 2, asked for 1") as e:
         ck.load_latest(shared_tmp, comm, degree=1)
     assert not isinstance(e.value, ck.CheckpointCorrupt)
+    assert ck.list_checkpoints(shared_tmp) == [path]
+
+
+@pytest.mark.mpi
+def test_p1_velocity_round_trip_and_mismatch(shared_tmp):
+    """A State with u in P1 (mesh.velocity_degree = 1) comes back with u in P1, bitwise;
+    a run asking for Taylor–Hood is refused with the key named."""
+    comm = MPI.COMM_WORLD
+    st = rect_state(comm, velocity_degree=1)
+    snap = snapshot(st)
+    path = ck.write_checkpoint(shared_tmp, st, {})
+    st2, _, _ = ck.restore_state(path, comm, degree=1, velocity_degree=1)
+    assert st2.velocity_degree == 1 and st2.Vu.dofmap.index_map_bs == 2
+    assert_same_values(snap["u"], canonical(st2.u), "u")
+    with pytest.raises(CheckpointError, match="mesh.velocity_degree = 1, asked for 2"):
+        ck.load_latest(shared_tmp, comm, degree=1, velocity_degree=2)
     assert ck.list_checkpoints(shared_tmp) == [path]
 
 

@@ -114,6 +114,8 @@ BAD = [
     ("[output]\nevery = 0\n", ["output.every", ">= 1"]),
     ("[output]\nevery = 2.5\n", ["output.every", "integer"]),
     ("[vesicle]\naxes = [1.0]\n", ["vesicle.axes", "2"]),
+    ("[mesh]\nvelocity_degree = 1\n", ["mesh.velocity_degree = 1", "solver.coupling"]),
+    ("[mesh]\nvelocity_degree = 3\n", ["mesh.velocity_degree", "1 or 2"]),
     ("mesh = 3\n", ["[mesh]", "table"]),
     ("[mesh\n", ["not valid TOML"]),
 ]

@@ -65,13 +65,16 @@ def field_is(W, name):
     return PETSc.IS().createGeneral((m + start).astype(PETSc.IntType), comm=W.mesh.comm), Vk
 
 
-@pytest.mark.parametrize("boundary", ["box_shear", "walls_periodic"])
-def test_coupling_blocks_cancel_in_the_energy_law(boundary):
+@pytest.mark.parametrize("boundary, vdeg", [("box_shear", 2), ("walls_periodic", 2), ("walls_periodic", 1)])
+def test_coupling_blocks_cancel_in_the_energy_law(boundary, vdeg):
     """The φ transport by u and the membrane force on u are one form with its arguments
     exchanged: in the Jacobian A_φu = −Δt A_ugᵀ exactly (the φ row is multiplied by Δt);
     so are the c transport and the composition force: A_cu = −Δt A_uω_cᵀ; and the λ
-    column of the momentum is the transpose of the λ row's u part: A_uλ = A_λuᵀ."""
-    cfg, st, step = coupled(["physics.flow='shear'", f"physics.boundary='{boundary}'"])
+    column of the momentum is the transpose of the λ row's u part: A_uλ = A_λuᵀ. With u in
+    P1 (vdeg 1) the p̂ block is the Brezzi–Pitkäranta term: symmetric and negative
+    definite off the pinned dof, so the continuity row tested with p̂ only dissipates."""
+    cfg, st, step = coupled(["physics.flow='shear'", f"physics.boundary='{boundary}'",
+                             f"mesh.velocity_degree={vdeg}"])
     dt = 0.02
     step.dt.value = dt
     step.system.gather(step.w)  # the Jacobian at the State
@@ -99,18 +102,36 @@ def test_coupling_blocks_cancel_in_the_energy_law(boundary):
     D.transpose()
     D.axpy(-1.0, A_ulam)
     assert D.norm() <= 1e-12 * A_ulam.norm()
+    ip, _ = field_is(W, "p")
+    A_pp = block(A, ip, ip)
+    d = A_pp.getDiagonal()
+    free = d.array < 0  # the pinned p̂ dof (and MPC slaves) have a unit diagonal
+    if vdeg == 2:  # Taylor–Hood: no p̂ block besides the constraint rows
+        assert not COMM.allreduce(bool(free.any()), op=MPI.LOR)
+    else:
+        D = A_pp.copy()
+        D.transpose()
+        D.axpy(-1.0, A_pp)
+        assert D.norm() <= 1e-12 * A_pp.norm()
+        x = d.duplicate()
+        x.array[:] = np.where(free, np.sin(np.arange(free.size) + 7.0 * COMM.rank), 0.0)
+        y = d.duplicate()
+        A_pp.mult(x, y)
+        assert COMM.allreduce(bool(free.sum() > 0), op=MPI.LOR)
+        assert x.dot(y) < 0, x.dot(y)
     step.destroy()
 
 
-@pytest.mark.parametrize("dt", [0.01, 0.05])
-@pytest.mark.parametrize("Ca", [0.01, 36.0])
-def test_quiescent_energy_never_increases(Ca, dt):
+@pytest.mark.parametrize("Ca, dt, vdeg", [(Ca, dt, 2) for Ca in (0.01, 36.0) for dt in (0.01, 0.05)]
+                         + [(0.01, 0.05, 1), (36.0, 0.05, 1)])
+def test_quiescent_energy_never_increases(Ca, dt, vdeg):
     """Walls at rest: F (diagnostics' E_total) is non-increasing at every step at Δt far
     above the split scheme's capillary limit (0.5 h/Cs = 1.9e-3 here) and at a Ca where its
     bending limit is far lower still; ∫φ and ∫ζ(φ)c are conserved and the area held. ω starts as the
     discrete one of φ⁰ (the L² projection): the analytic initial ω (initial.set_omega's
-    default) has a different bending energy (+7 % here), which the first step replaces."""
-    cfg, st, step = coupled(["physics.flow='quiescent'", f"physics.Ca={Ca}"])
+    default) has a different bending energy (+7 % here), which the first step replaces.
+    vdeg 1: u in P1 with the pressure stabilization, the same law."""
+    cfg, st, step = coupled(["physics.flow='quiescent'", f"physics.Ca={Ca}", f"mesh.velocity_degree={vdeg}"])
     set_omega(st, cfg, method="projection")
     energy = EnergyMonitor(st, cfg)
     phi0, S0, m0 = integral(st, st.phi), st.S0, integral(st, surface_mass(st, cfg))
@@ -144,9 +165,11 @@ def test_area_held_in_shear_and_penalty_shrinks_it():
 
 
 @pytest.mark.mpi
-def test_same_diagnostics_on_any_number_of_ranks(shared_tmp):
+@pytest.mark.parametrize("vdeg", [2, 1])
+def test_same_diagnostics_on_any_number_of_ranks(shared_tmp, vdeg):
     cfg = config.load(overrides=COARSE + ["physics.flow='shear'", "physics.boundary='walls_periodic'",
-                                          "time.dt=0.02", "time.t_end=0.1", "output.every=1"])
+                                          "time.dt=0.02", "time.t_end=0.1", "output.every=1",
+                                          f"mesh.velocity_degree={vdeg}"])
     a, b = run_on_all_ranks_and_one(cfg, shared_tmp)
     assert len(a["t"]) == 6
     assert_same_columns(a, b, 1e-8)
@@ -297,3 +320,25 @@ def test_newton_error_estimate():
     assert newton_error(1e-3, np.inf) == np.inf  # first iteration
     # the measured sequence of docs/implicit.md: the third update stops Newton at tol 1e-6
     assert newton_error(1.7e-5, 8.5e-4) < 1e-6 < newton_error(8.5e-4, 5.3e-2)
+
+
+def test_p1_velocity_tank_treading_angle_near_taylor_hood(tmp_path):
+    """configs/tank_treading_2d.toml (h = ε = 0.1), implicit, Δt = auto, to t = 1: θ with u in
+    P1 (mesh.velocity_degree = 1, the Brezzi–Pitkäranta term) within 0.2° of Taylor–Hood's
+    (measured 0.07°; with β = 0.4 instead of 0.001 it is 0.51°: docs/implicit.md, "The P1–P1
+    velocity"); ∫φ and the area the same to 1e-9 in both."""
+    from pathlib import Path
+
+    tt = Path(__file__).resolve().parent.parent / "configs" / "tank_treading_2d.toml"
+    out = {}
+    for vdeg in (2, 1):
+        cfg = config.load(tt, overrides=["solver.coupling='implicit'", "time.dt='auto'", "time.t_end=1.0",
+                                         "output.interval=0.5", f"mesh.velocity_degree={vdeg}"])
+        run(cfg, out=tmp_path / f"u{vdeg}", quiet=True)
+        out[vdeg] = read_csv(tmp_path / f"u{vdeg}" / "diagnostics.csv")
+    a, b = out[1], out[2]
+    assert a["t"][-1] == pytest.approx(1.0) and b["t"][-1] == pytest.approx(1.0)
+    assert b["theta_deg"][-1] > 20  # it has turned into the flow
+    assert abs(a["theta_deg"][-1] - b["theta_deg"][-1]) < 0.2, (a["theta_deg"], b["theta_deg"])
+    for k in ("volume", "area"):
+        assert abs(a[k][-1] / b[k][-1] - 1) < 1e-9, k
