@@ -923,9 +923,10 @@ def _fill(rd: _Reader, V, group: str, funcs: list) -> None:
 def restore_state(path, comm=MPI.COMM_WORLD, degree: int | None = None, velocity_degree: int | None = None):
     """The State stored in checkpoint ``path``, rebuilt on its own mesh on ``comm`` (any
     number of ranks), with t, step and S0 set.  ``degree`` and ``velocity_degree``
-    (mesh.degree, mesh.velocity_degree of the run) must match the stored ones when given.  Returns (State, meta, extra): meta the dict given to
-    write_checkpoint, extra the named Functions (on State.V / Vp / Vu when their element
-    matches, else on a new Lagrange space).  ``state.extras["checkpoint"]`` holds the path,
+    (mesh.degree, mesh.velocity_degree of the run) must match the stored ones when given.
+    Returns (State, meta, extra): meta the dict given to write_checkpoint, extra the named
+    Functions (on State.V / Vp / Vu when their element matches, else on a new Lagrange
+    space).  ``state.extras["checkpoint"]`` holds the path,
     step, t and the number of ranks it was written on.  Collective."""
     rd = _Reader(comm, path)
     try:
@@ -990,8 +991,8 @@ def load_latest(folder, comm=MPI.COMM_WORLD, degree: int | None = None,
     A newer checkpoint that is corrupt (:class:`CheckpointCorrupt`: truncated, checksum
     mismatch, incomplete, ...) is logged with the reason and, with ``quarantine``, renamed
     to ``<name>.corrupt`` (rank 0) so it leaves the rotation; then the previous one is
-    tried.  Other errors (a ``degree`` or ``velocity_degree`` that does not match, an unknown format version, a
-    permission error) are raised at once.  Raises CheckpointCorrupt listing every reason
+    tried.  Other errors (a ``degree`` or ``velocity_degree`` that does not match, an
+    unknown format version, a permission error) are raised at once.  Raises CheckpointCorrupt listing every reason
     when all are corrupt.  Returns Restored(state, meta, extra, path, skipped).  Collective."""
     cps = comm.bcast(list_checkpoints(folder) if comm.rank == 0 else None, root=0)
     skipped = []

@@ -427,10 +427,11 @@ def transfer_state(state: State, new_mesh, new_facet_tags, cfg, restore: bool = 
                    project_velocity=None, phi_transfer: str = "profile") -> State:
     """A State on ``new_mesh`` with every field of ``state`` interpolated onto it.
 
-    Moves phi, omega, g, c, omega_c, p, lam (P1) and u (P2), and t, step, S0, extras.
+    Moves phi, omega, g, c, omega_c, p, lam (P1) and u (P2, or P1 with
+    mesh.velocity_degree = 1), and t, step, S0, extras.
     ``restore``: make ∫φ and ∫ζ_φ c equal to their values on the old mesh
     (:func:`restore_conservation`).  ``project_velocity``: None → our
-    :func:`divergence_free_projection` (skipped when u ≡ 0); a callable
+    :func:`divergence_free_projection` (skipped when u ≡ 0 or u is P1); a callable
     ``f(new_state) -> dict`` (e.g. the fluid step's own projection); False → none.
     ``phi_transfer``: "profile" interpolates ψ = atanh φ and r (:func:`profile_split`)
     and sets φ = tanh ψ + r; "nodal" interpolates φ itself.
@@ -469,6 +470,10 @@ def transfer_state(state: State, new_mesh, new_facet_tags, cfg, restore: bool = 
     t1 = time.perf_counter()
     u_max = state.comm.allreduce(float(np.abs(state.u.x.array).max()) if state.u.x.array.size else 0.0,
                                  op=MPI.MAX)
+    if project_velocity is None and new.velocity_degree != 2:
+        # the projection is onto Taylor–Hood fields; P1 u runs only with the implicit coupling,
+        # whose step solves for u and takes uⁿ only in the O(Re) inertia and the predictor
+        project_velocity = False
     if project_velocity is None:
         if u_max > 0:
             report["divergence"] = {"old": divergence_norms(state.u), **divergence_free_projection(new.u)}

@@ -342,3 +342,24 @@ def test_p1_velocity_tank_treading_angle_near_taylor_hood(tmp_path):
     assert abs(a["theta_deg"][-1] - b["theta_deg"][-1]) < 0.2, (a["theta_deg"], b["theta_deg"])
     for k in ("volume", "area"):
         assert abs(a[k][-1] / b[k][-1] - 1) < 1e-9, k
+
+
+def test_p1_velocity_survives_a_remesh(tmp_path):
+    """mesh.adapt with u in P1 (box_shear, re-meshed every 3 steps): the velocity moves to
+    the new mesh as P1 (the Taylor–Hood divergence-free projection is skipped: the implicit
+    step solves for u), each re-mesh keeps ∫φ, and the run reaches t_end. (box_shear itself
+    is not exactly conservative: ∫φ drifts by 1e-7 over these 8 steps with u in P1 and by
+    4e-9 with P2, re-meshed or not.)"""
+    import re
+
+    cfg = config.load(overrides=COARSE + ["physics.flow='shear'", "physics.boundary='box_shear'",
+                                          "mesh.velocity_degree=1", "mesh.adapt=true", "mesh.remesh_every=3",
+                                          "time.dt=0.005", "time.t_end=0.04", "output.every=1"])
+    run(cfg, out=tmp_path, quiet=True)
+    d = read_csv(tmp_path / "diagnostics.csv")
+    assert d["t"][-1] == pytest.approx(0.04) and np.isfinite(d["E_total"]).all()
+    log = (tmp_path / "run.log").read_text()
+    kept = re.findall(r"int phi (\S+) -> (\S+) ", log)
+    assert len(kept) >= 2 and log.count("remesh (gmsh)") == len(kept)
+    for before, after in kept:
+        assert abs(float(after) / float(before) - 1) < 1e-10, (before, after)
