@@ -52,7 +52,8 @@ def first_jacobian(comm, dim: int, h: float, eps: float, dt: float, Ca: float | 
                    boundary: str = "walls_periodic", velocity_degree: int = 2):
     """The shear box of this benchmark (``boundary``, implicit coupling; 3D: the small box
     of tests/test_coupled.py) with the first Newton Jacobian and residual assembled at Δt = dt
-    from the initial state (u in P``velocity_degree``, mesh.velocity_degree). Returns (cfg, step); the system is ``step.system`` (A, b)."""
+    from the initial state (u in P``velocity_degree``, mesh.velocity_degree). Returns
+    (cfg, step); the system is ``step.system`` (A, b)."""
     over = [f"mesh.h_membrane={h}", f"interface.eps_phi={eps}", f"interface.eps_c={eps}"]
     over += (["mesh.dim=3", "mesh.half_lengths=[1.2, 1.0, 1.0]", "vesicle.axes=[0.6, 0.45, 0.45]",
               f"mesh.h_bulk={max(0.5, 2 * h)}", "mesh.band_width=0.25"] if dim == 3 else ["mesh.h_bulk=0.25"])
