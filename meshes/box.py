@@ -487,14 +487,16 @@ def estimate_size(cfg) -> dict:
     (interior-dominated meshes).
 
     Memory (``memory_bytes``, ``memory_model``): peak resident size of a coupled step in one
-    process, fitted to measured 2-step runs (see the code); ``mesh_build_bytes`` and
+    process, fitted to measured 2-step runs (see the code): the split scheme's, or with
+    ``solver.coupling = "implicit"`` the factorization of the coupled system of
+    ``dofs_coupled`` dofs (IMPLICIT_MEMORY_FIT); ``mesh_build_bytes`` and
     ``mesh_build_seconds``: the gmsh build (rank 0) per cell.  Beyond the fitted range
     (3D: up to 127k cells, 11 GB) these are extrapolations, good to an order of magnitude:
     use them to refuse a run, not to size a queue request to the last GB.  Several ranks
     need somewhat more in total (each rank's own Python/PETSc, ghost layers).
 
     Returns a dict: cells, vertices, edges, dofs_P1, dofs_P2, dofs_P2_vector, dofs_V (the
-    phase-field space of mesh.degree), memory_bytes, mesh_build_bytes, mesh_build_seconds
+    phase-field space of mesh.degree), dofs_coupled, step (what memory_bytes is for), memory_bytes, mesh_build_bytes, mesh_build_seconds
     and the model's terms (volume_term, boundary_term, band_area, ...).
     """
     m, v = cfg.mesh, cfg.vesicle
@@ -592,6 +594,20 @@ def estimate_size(cfg) -> dict:
     else:
         mem = 1.5e8 + 13826.0 * cells + 909.0 * n_lu ** (4.0 / 3.0)
         out["memory_model"] = "150 MB + 13.8 kB * cells + 909 B * (3 dofs_V)^(4/3)"
+    # The implicit coupled step (solver.coupling = "implicit") factors one system of the nine
+    # fields (u, p, φ, ω, g, λ, c, ω_c, b̃): N = d·dofs_u + dofs_P1 + 7·dofs_V, u in P2 or P1
+    # (mesh.velocity_degree). Its MUMPS factors dominate; fitted on peak RSS of 3-step runs
+    # (IMPLICIT_MEMORY_FIT, docs/implicit.md "Memory"): 2D shear_2d, P1 and P2 u, N = 27k-462k
+    # (-9..+7%); 3D sec32_d070_tiny/sec32_d025_tiny, P1 and P2 u, N = 20k-94k (-24..+14%).
+    n_u = out["dofs_P2"] if int(getattr(m, "velocity_degree", 2)) == 2 else out["dofs_P1"]
+    out["dofs_coupled"] = int(dim * n_u + out["dofs_P1"] + 7 * out["dofs_V"])
+    out["step"] = "a coupled step on one process"
+    if getattr(getattr(cfg, "solver", None), "coupling", "split") == "implicit":
+        out["step"] = f"an implicit coupled step of {out['dofs_coupled']} dofs on one process"
+        a0, b0, e0 = IMPLICIT_MEMORY_FIT[dim]
+        mem = a0 + b0 * out["dofs_coupled"] ** e0
+        out["memory_model"] = (f"{a0 / 1e6:.0f} MB + {b0:.4g} B * N^{e0:.3g}, N = {out['dofs_coupled']} "
+                               "dofs of the implicit coupled system")
     out["memory_bytes"] = int(mem)
     # gmsh build on rank 0 (peak RSS of mesh_from_config, serial; 2D ±1%, 3D ±4% up to 630k cells)
     out["mesh_build_bytes"] = int({2: 1.45e8 + 1036.0 * cells, 3: 1.59e8 + 736.0 * cells}[dim])
@@ -599,6 +615,11 @@ def estimate_size(cfg) -> dict:
     out.update({"volume_term": vol_term, "boundary_term": bnd_term, "membrane_area": area,
                 "membrane_mean_curvature_integral": curv, "box_volume": box_volume})
     return out
+
+
+#: peak RSS (bytes) of an implicit coupled step, a + b·N^e in the system's dof count N, per dim
+#: (estimate_size; least squares in the relative error on the runs named there)
+IMPLICIT_MEMORY_FIT = {2: (6.6e7, 11693.0, 1.0), 3: (4.37e8, 1515.0, 4.0 / 3.0)}
 
 
 # ---------------------------------------------------------------- the guard before building
@@ -646,7 +667,7 @@ def _gb(n: float) -> str:
 def estimate_line(est: dict) -> str:
     """'estimate: N cells, M P1 dofs, about X GB' (the line `femvesicle config` prints)."""
     return (f"estimate: {est['cells']} cells, {est['dofs_P1']} P1 dofs, about {_gb(est['memory_bytes'])} "
-            f"(a coupled step on one process; gmsh build {_gb(est['mesh_build_bytes'])}, "
+            f"({est['step']}; gmsh build {_gb(est['mesh_build_bytes'])}, "
             f"~{est['mesh_build_seconds']:.2g} s)")
 
 
@@ -666,7 +687,7 @@ def size_guard(cfg, comm=MPI.COMM_WORLD, force: bool = False) -> dict:
         keys = ", ".join(f"{k} = {v:.6g}" if isinstance(v, float) else f"{k} = {v!r}" for k, v in val.items())
         raise MeshTooLarge(
             f"mesh too large for this machine: {keys} give about {est['cells']} cells "
-            f"({est['dofs_P1']} P1 dofs) and need about {_gb(need)} (a coupled step on one process; the gmsh "
+            f"({est['dofs_P1']} P1 dofs) and need about {_gb(need)} ({est['step']}; the gmsh "
             f"build alone {_gb(est['mesh_build_bytes'])} and ~{est['mesh_build_seconds']:.2g} s), more than the "
             f"{_gb(avail)} available ({source}); raise mesh.h_membrane or mesh.h_bulk, narrow mesh.band_width, "
             f"or pass --force (run(..., force=True)) to build it anyway")

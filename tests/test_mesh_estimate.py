@@ -86,3 +86,38 @@ def test_size_guard(monkeypatch):
     monkeypatch.setenv(MEMORY_ENV, "1M")
     with pytest.raises(MeshTooLarge, match=r"\$FEMVESICLE_MEMORY_AVAILABLE"):
         size_guard(small, MPI.COMM_WORLD)
+
+
+@pytest.mark.parametrize("vdeg", [1, 2])
+def test_implicit_estimate_is_the_coupled_system(vdeg):
+    """solver.coupling = "implicit": the memory is that of one factorization of the nine-field
+    system, N = d·dofs_u + dofs_P1 + 7·dofs_V (forms.coupled.mixed_element). N matches the mixed
+    space on the built mesh to the vertex count's tolerance, and the estimate exceeds the split
+    scheme's (whose three- and two-field systems are factored apart): on shear_2d at
+    h = 0.0125 the implicit run peaked at 3.8 GB (P1 u) and 5.6 GB (P2 u), the split
+    estimate was 0.98 GB (docs/implicit.md, "Memory")."""
+    from pathlib import Path
+
+    from dolfinx import fem
+
+    from femvesicle.forms.coupled import mixed_element
+
+    shear = Path(__file__).resolve().parents[1] / "configs" / "shear_2d.toml"
+
+    over = [*BAND_2D, "solver.coupling='implicit'", f"mesh.velocity_degree={vdeg}"]
+    cfg = config.load(overrides=over)
+    est = estimate_size(cfg)
+    msh, _, _ = mesh_from_config(MPI.COMM_WORLD, cfg)
+    W = fem.FunctionSpace(msh, mixed_element(msh, 1, vdeg))
+    n = W.dofmap.index_map.size_global * W.dofmap.index_map_bs
+    assert est["dofs_coupled"] == pytest.approx(n, rel=0.35)
+    assert "implicit coupled step" in est["step"] and f"{est['dofs_coupled']} dofs" in est["step"]
+    split = estimate_size(config.load(overrides=BAND_2D))
+    assert split["cells"] == est["cells"] and "implicit" not in split["step"]
+    fine = ["mesh.h_membrane=0.0125", "interface.eps_phi=0.05", "interface.eps_c=0.05"]
+    e_imp = estimate_size(config.load(shear, overrides=[*fine, *over[4:]]))
+    e_split = estimate_size(config.load(shear, overrides=[*fine, "solver.coupling='split'"]))
+    assert e_imp["memory_bytes"] > 3 * e_split["memory_bytes"]
+    e_p1 = estimate_size(config.load(shear, overrides=[*fine, "solver.coupling='implicit'",
+                                                                          "mesh.velocity_degree=1"]))
+    assert e_imp["memory_bytes"] >= e_p1["memory_bytes"]
