@@ -453,6 +453,10 @@ class CoupledMG:
     - smoothed aggregation (GAMG) of the scalar K + M of the node sub-space, each prolongation
       P acting on all fields alike, P ⊗ I_nf, as in MembraneMG.
 
+    With every field on the node element (u in P1, mesh.velocity_degree = 1) T is a square
+    renumbering: it is composed into the next prolongation, and there is no node level. A square
+    prolongation gets its transpose as the restriction (PETSc restricts by a square P itself).
+
     T keeps the Dirichlet and MPC slave rows (identity rows of the system): with them dropped,
     coarse dofs without fine rows made PETSc's Galerkin product fail on 2 ranks. Coarse operators are Galerkin (Tᵀ J T ...). With ILU smoothing on every level (COUPLED_MG)
     the Galerkin node-level operator, an equal-order P1 velocity–pressure system, needed no
@@ -556,8 +560,15 @@ class CoupledMG:
             nodes = np.repeat(np.arange(m_loc, dtype=np.int64), nf)
             kinds = np.tile(np.arange(nf, dtype=np.int64), m_loc)
             self.P.append(_expand(Pl, nodes, kinds, nf, (nf * m_loc, nf * M), (nf * c_loc, nf * C), comm))
-        self.P.append(T)
+        if T.getSize()[0] == T.getSize()[1] and self.P:
+            # every field on the node element (P1–P1): T only renumbers, and a node level would
+            # repeat the finest one; compose it into the last prolongation
+            self.P[-1] = T.matMult(self.P[-1])
+            T.destroy()
+        else:
+            self.P.append(T)
         self.levels = len(self.P) + 1
+        self._R = []
         self.fields = nf
         pc.destroy()
         scalar.destroy()
@@ -569,9 +580,15 @@ class CoupledMG:
         pc.setMGLevels(self.levels)
         for level, P in enumerate(self.P, start=1):
             pc.setMGInterpolation(level, P)
+            if P.getSize()[0] == P.getSize()[1]:
+                # PETSc restricts by P itself, not Pᵀ, when P is square (MatRestrict goes by shape)
+                R = P.copy()
+                R.transpose()
+                self._R.append(R)
+                pc.setMGRestriction(level, R)
         ksp.setFromOptions()
 
     def destroy(self) -> None:
-        for P in self.P:
+        for P in self.P + self._R:
             P.destroy()
-        self.P = []
+        self.P, self._R = [], []

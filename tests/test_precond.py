@@ -289,3 +289,60 @@ def test_multigrid_survives_a_preconditioner_reset():
         phis.append(st.phi.x.array.copy())
         step.destroy()
     assert np.abs(phis[1] - phis[0]).max() <= 1e-9
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("vdeg", [1, 2])
+def test_coupled_mg_coarse_correction_is_galerkin(vdeg):
+    """One V-cycle of CoupledMG with no smoothing is the Galerkin coarse correction: its residual
+    r = b − J x is orthogonal to the coarse space, Pᵀ r = 0 (P the product of the prolongations,
+    the coarsest solve exact). With every field on the node element (P1–P1) the node transfer
+    was square, and PETSc restricts by a square P itself, not by Pᵀ: the residual was then 27 %
+    of b and not orthogonal (2D h = ε = 0.05); the transfer is now composed into the next
+    prolongation, and a square P gets its transpose as the restriction."""
+    from femvesicle.coupled import ImplicitCoupled
+    from femvesicle.forms.coupled import FIELDS
+
+    comm = MPI.COMM_WORLD
+    cfg = config.load(overrides=COUPLED_OVER + ["physics.boundary='walls_periodic'", f"mesh.velocity_degree={vdeg}"])
+    mesh, _, ft = mesh_from_config(comm, cfg)
+    st = initial_state(mesh, ft, cfg)
+    step = ImplicitCoupled(st, cfg)
+    s = step.system
+    step.dt.value = 0.01
+    s.gather(step.w)
+    step.w.x.scatter_forward()
+    step._b()
+    s.assemble_matrix()
+    s.assemble_rhs()
+    A, b = s.A, s.b
+    mg = precond.CoupledMG(step.space, FIELDS.index("p"), "test_cmg_hierarchy_")
+    assert all(P.getSize()[0] != P.getSize()[1] for P in mg.P)  # no level only renumbers
+    opts = PETSc.Options()
+    for k, v in {"ksp_type": "richardson", "ksp_max_it": 1, "ksp_norm_type": "none", "pc_mg_galerkin": "both",
+                 "mg_levels_ksp_type": "richardson", "mg_levels_ksp_max_it": 0, "mg_coarse_ksp_type": "preonly",
+                 "mg_coarse_pc_type": "lu", "mg_coarse_pc_factor_mat_solver_type": "mumps"}.items():
+        opts["test_cmg_" + k] = v
+    ksp = PETSc.KSP().create(comm)
+    ksp.setOptionsPrefix("test_cmg_")
+    ksp.setOperators(A)
+    mg.configure(ksp)
+    x = b.duplicate()
+    ksp.solve(b, x)
+    r = b.duplicate()
+    A.mult(x, r)
+    r.axpy(-1.0, b)
+    P = mg.P[0]
+    for Q in mg.P[1:]:
+        P = Q.matMult(P)
+    Ptr, Ptb = P.createVecRight(), P.createVecRight()
+    P.multTranspose(r, Ptr)
+    P.multTranspose(b, Ptb)
+    assert Ptr.norm() <= 1e-9 * Ptb.norm(), Ptr.norm() / Ptb.norm()
+    assert r.norm() < b.norm()
+    for k in list(opts.getAll()):
+        if k.startswith("test_cmg_"):
+            opts.delValue(k)
+    ksp.destroy()
+    mg.destroy()
+    step.destroy()
