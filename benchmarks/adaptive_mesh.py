@@ -117,7 +117,7 @@ def run(dim, comm, uniform=True, remeshers=("refine", "gmsh")):
         rep, tr = new.extras["remesh"], new.extras["transfer"]
         dv = tr.get("divergence", {})
         say(comm, f"remesh ({r:6s})   : {rep['dofs_before']['P1']} -> {rep['dofs_after']['P1']} P1 dofs, "
-                  f"{rep['dofs_after']['P2_vector']} P2 velocity dofs; total {t:.2f} s = mesh "
+                  f"{rep['dofs_after']['u']} velocity dofs; total {t:.2f} s = mesh "
                   f"{rep['seconds_mesh']:.2f} + interpolate {tr['seconds_interpolate']:.2f} + velocity "
                   f"{tr['seconds_velocity']:.2f} ({dv.get('solver', '-')}, {dv.get('iterations', '-')} its) + rest")
         ri, ra = rep["rel_change_interpolated"], rep["rel_change_after"]

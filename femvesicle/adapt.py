@@ -507,8 +507,9 @@ class RemeshPolicy:
 
 # ---------------------------------------------------------------- remesh
 def _dofs(state) -> dict:
+    """P1 (phase-field space), u (the velocity space's dofs, P2 or P1 vector) and cell counts."""
     return {"P1": state.V.dofmap.index_map.size_global,
-            "P2_vector": state.Vu.dofmap.index_map.size_global * state.Vu.dofmap.index_map_bs,
+            "u": state.Vu.dofmap.index_map.size_global * state.Vu.dofmap.index_map_bs,
             "cells": state.mesh.topology.index_map(state.mesh.topology.dim).size_global}
 
 
