@@ -7,7 +7,8 @@
 
 For each h: the first Newton Jacobian on the shear box of benchmarks/coupled_blocks.py
 (3D: its small box, h_bulk = max(0.5, 2h)) solved once with FGMRES (rtol 10⁻¹⁰) and CoupledMG
-(precond.COUPLED_MG: ILU(1) on every level, four smoothing iterations; options under ``cmg_``,
+(precond.COUPLED_MG: ILU(1) on every level, four smoothing iterations, eight with
+``--velocity-degree 1`` (COUPLED_MG_P1); options under ``cmg_``,
 the scalar hierarchy under ``cmg_hierarchy_``), and with ``--direct`` also by MUMPS. Prints
 the dofs, levels, iterations, seconds of the hierarchy and of the solve (its set-up, the
 Galerkin products and ILU factorizations, included), the true relative residual, the P1
@@ -61,7 +62,8 @@ def main() -> None:
     a = ap.parse_args()
     comm = MPI.COMM_WORLD
     opts = PETSc.Options()
-    precond.set_defaults("cmg_", {**precond.COUPLED_MG, "ksp_rtol": 1e-10, "ksp_atol": 1e-14})
+    base = precond.COUPLED_MG_P1 if a.velocity_degree == 1 else precond.COUPLED_MG
+    precond.set_defaults("cmg_", {**base, "ksp_rtol": 1e-10, "ksp_atol": 1e-14})
     for k, v in {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps",
                  "mat_mumps_icntl_14": 400}.items():
         opts["lu_" + k] = v

@@ -98,7 +98,7 @@ from femvesicle.forms import energy as E
 from femvesicle.forms.composition import quadrature_degrees
 from femvesicle.forms.membrane import b_expression, quadrature_degree
 from femvesicle.membrane import is_periodic, phase_space
-from femvesicle.precond import COUPLED_MG, CoupledMG
+from femvesicle.precond import COUPLED_MG, COUPLED_MG_P1, CoupledMG
 from femvesicle.solvers import DIRECT, LinearSystem, Projector, Record, SolverError, lagged_lu
 
 log = logging.getLogger("femvesicle")
@@ -106,6 +106,7 @@ log = logging.getLogger("femvesicle")
 ITERATIVE = lagged_lu(rtol=1e-10, atol=1e-14)
 #: solver.coupled = "mg": FGMRES with CoupledMG to the tolerance of "iterative"
 MULTIGRID = {**COUPLED_MG, "ksp_rtol": 1e-10, "ksp_atol": 1e-14}
+MULTIGRID_P1 = {**COUPLED_MG_P1, "ksp_rtol": 1e-10, "ksp_atol": 1e-14}
 #: solver.coupled = "mg": the multigrid (its Galerkin products and ILU factorizations) is kept over
 #: Newton iterations and steps until FGMRES needs more than this × the iterations of its first solve
 MG_GROWTH = 1.5
@@ -227,7 +228,8 @@ class ImplicitCoupled:
         J = ufl.derivative(F, self.w, ufl.TrialFunction(W))
         self.mode = cfg.solver.coupled
         iterative = self.mode == "iterative"
-        defaults = {"iterative": ITERATIVE, "mg": MULTIGRID}.get(self.mode, DIRECT)
+        mg_defaults = MULTIGRID_P1 if state.velocity_degree == 1 else MULTIGRID
+        defaults = {"iterative": ITERATIVE, "mg": mg_defaults}.get(self.mode, DIRECT)
         self.system = LinearSystem(
             fem.form(J), fem.form(-F), self.space, PREFIX, defaults, bcs=bcs,
             fields=(state.u, self.p_hat, state.phi, state.omega, state.g, self.lam_hat, state.c, state.omega_c,

@@ -436,6 +436,9 @@ class MembraneMG:
 #: (ILU(0) of the full coupled matrix did not converge: 2D ε = h = 0.05, Ca = 36, Δt = 0.02) and
 #: four smoothing iterations (2D h = ε/2: 40 outer iterations against 78 with two)
 COUPLED_MG = {**MG, "mg_levels_ksp_max_it": 4, "mg_levels_sub_pc_factor_levels": 1}
+#: the same on the P1–P1 system (mesh.velocity_degree = 1): eight smoothing iterations (3D small
+#: box, h = 0.25–0.125: 12–57 outer iterations, against 23 to more than 300 with four)
+COUPLED_MG_P1 = {**COUPLED_MG, "mg_levels_ksp_max_it": 8}
 
 
 class CoupledMG:

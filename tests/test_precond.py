@@ -346,3 +346,22 @@ def test_coupled_mg_coarse_correction_is_galerkin(vdeg):
     ksp.destroy()
     mg.destroy()
     step.destroy()
+
+
+@pytest.mark.mpi
+def test_coupled_mg_step_p1_velocity_3d():
+    """solver.coupled = "mg" on the P1–P1 system (mesh.velocity_degree = 1), the small 3D shear
+    box at h = 0.25, ε = 0.125, the first step from the profile (Δt = 10⁻⁵, as time.dt = "auto"
+    takes it; at 10⁻³ Newton diverges from that profile on this mesh, test_coupled.py): MUMPS's φ
+    and u to 1e-8, and few iterations a linear solve (10.5 measured on one process; φ to 10⁻¹³,
+    u to 8·10⁻¹⁰ relative). Before the restriction fix the multigrid
+    did not converge on this system (0.77 after 300 iterations at h = 0.2, Δt = 0.02)."""
+    over = ["mesh.dim=3", "mesh.half_lengths=[1.2, 1.0, 1.0]", "vesicle.axes=[0.6, 0.45, 0.45]",
+            "mesh.h_membrane=0.25", "mesh.h_bulk=0.5", "mesh.band_width=0.25", "interface.eps_phi=0.125",
+            "interface.eps_c=0.125", "solver.coupling='implicit'", "physics.flow='shear'",
+            "physics.boundary='walls_periodic'", "mesh.velocity_degree=1"]
+    rec, its, levels, dphi, du, u_max = coupled_mg_against_direct(over, 1e-5)
+    assert levels >= 2
+    assert rec.iterations <= 25 * 2 * its, rec.iterations / (2 * its)
+    assert dphi <= 1e-8, dphi
+    assert du <= 1e-8 * u_max, du / u_max
