@@ -208,7 +208,8 @@ class SolverConfig:
                        "iterations; direct: Newton, MUMPS LU every iteration; mg: Newton, FGMRES with the "
                        "monolithic multigrid femvesicle.precond.CoupledMG on the whole system (bounded iterations and "
                        "memory on 3D meshes, but slow; fails at Ca = 0.01; with mesh.velocity_degree = 1 it "
-                       "converges in 3D but not in 2D, where its ILU smoother diverges; docs/implicit.md)",
+                       "converges in 3D at h ≥ eps_phi but not at h < eps_phi, nor in 2D, where its ILU smoother "
+                       "diverges; docs/implicit.md)",
                        choices=("anderson", "iterative", "direct", "mg"))
     newton_max: int = key(10, "coupling = implicit: Newton iterations per step at most; not converged by then "
                           "is a solver failure (1: one linearized step, accepted as it is); the first step of a run, "

@@ -437,7 +437,8 @@ class MembraneMG:
 #: four smoothing iterations (2D h = ε/2: 40 outer iterations against 78 with two)
 COUPLED_MG = {**MG, "mg_levels_ksp_max_it": 4, "mg_levels_sub_pc_factor_levels": 1}
 #: the same on the P1–P1 system (mesh.velocity_degree = 1): eight smoothing iterations (3D small
-#: box, h = 0.25–0.125: 12–57 outer iterations, against 23 to more than 300 with four)
+#: box, h = 0.25–0.125: 12–57 outer iterations, against 23 to more than 300 with four; at
+#: h = 0.1 < ε, and in 2D, the ILU smoother diverges either way)
 COUPLED_MG_P1 = {**COUPLED_MG, "mg_levels_ksp_max_it": 8}
 
 
