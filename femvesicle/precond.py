@@ -572,7 +572,9 @@ class CoupledMG:
         else:
             self.P.append(T)
         self.levels = len(self.P) + 1
-        self._R = []
+        # PETSc restricts by a square P itself, not by Pᵀ (MatRestrict goes by shape): give
+        # such a level its transpose
+        self._R = [_transposed(P) if P.getSize()[0] == P.getSize()[1] else None for P in self.P]
         self.fields = nf
         pc.destroy()
         scalar.destroy()
@@ -582,17 +584,19 @@ class CoupledMG:
         pc = ksp.getPC()
         pc.setType(PETSc.PC.Type.MG)
         pc.setMGLevels(self.levels)
-        for level, P in enumerate(self.P, start=1):
+        for level, (P, R) in enumerate(zip(self.P, self._R), start=1):
             pc.setMGInterpolation(level, P)
-            if P.getSize()[0] == P.getSize()[1]:
-                # PETSc restricts by P itself, not Pᵀ, when P is square (MatRestrict goes by shape)
-                R = P.copy()
-                R.transpose()
-                self._R.append(R)
+            if R is not None:
                 pc.setMGRestriction(level, R)
         ksp.setFromOptions()
 
     def destroy(self) -> None:
-        for P in self.P + self._R:
+        for P in self.P + [R for R in self._R if R is not None]:
             P.destroy()
         self.P, self._R = [], []
+
+
+def _transposed(P: PETSc.Mat) -> PETSc.Mat:
+    R = P.copy()
+    R.transpose()
+    return R

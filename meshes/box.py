@@ -496,8 +496,9 @@ def estimate_size(cfg) -> dict:
     need somewhat more in total (each rank's own Python/PETSc, ghost layers).
 
     Returns a dict: cells, vertices, edges, dofs_P1, dofs_P2, dofs_P2_vector, dofs_V (the
-    phase-field space of mesh.degree), dofs_coupled, step (what memory_bytes is for), memory_bytes, mesh_build_bytes, mesh_build_seconds
-    and the model's terms (volume_term, boundary_term, band_area, ...).
+    phase-field space of mesh.degree), dofs_coupled, step (what memory_bytes is for),
+    memory_bytes, mesh_build_bytes, mesh_build_seconds and the model's terms (volume_term,
+    boundary_term, band_area, ...).
     """
     m, v = cfg.mesh, cfg.vesicle
     dim = int(m.dim)
@@ -597,8 +598,9 @@ def estimate_size(cfg) -> dict:
     # The implicit coupled step (solver.coupling = "implicit") factors one system of the nine
     # fields (u, p, φ, ω, g, λ, c, ω_c, b̃): N = d·dofs_u + dofs_P1 + 7·dofs_V, u in P2 or P1
     # (mesh.velocity_degree). Its MUMPS factors dominate; fitted on peak RSS of 3-step runs
-    # (IMPLICIT_MEMORY_FIT, docs/implicit.md "Memory"): 2D shear_2d, P1 and P2 u, N = 27k-462k
-    # (-9..+7%); 3D sec32_d070_tiny/sec32_d025_tiny, P1 and P2 u, N = 20k-94k (-24..+14%).
+    # (IMPLICIT_MEMORY_FIT; docs/implicit.md, "Memory of the implicit step"): 2D shear_2d, P1
+    # and P2 u, N = 27k-462k (-9..+7%); 3D sec32_d070_tiny/sec32_d025_tiny, P1 and P2 u,
+    # N = 20k-94k (-24..+14%).
     n_u = out["dofs_P2"] if int(getattr(m, "velocity_degree", 2)) == 2 else out["dofs_P1"]
     out["dofs_coupled"] = int(dim * n_u + out["dofs_P1"] + 7 * out["dofs_V"])
     out["step"] = "a coupled step on one process"
