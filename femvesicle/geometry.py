@@ -101,6 +101,19 @@ def signed_distance(x: np.ndarray, vesicle, dim: int, cutoff: float | None = Non
     return ellipsoid_distance(body_coordinates(x, vesicle, dim), semi_axes(vesicle, dim), cutoff=cutoff)
 
 
+def gmsh_distance(x: np.ndarray, vesicle, dim: int) -> np.ndarray:
+    """The estimate of |distance| that :func:`gmsh_distance_expr` hands gmsh, on points x
+    (3, N) or (dim, N): |ρ − 1| ρ / (|∇ρ²|/2), ρ² = Σ (x_j/a_j)² in body coordinates. Exact
+    for a sphere and along the axes. Off the tips of a slender ellipsoid it reads less than the
+    distance (down to 0.6 of it for axes (1, 0.25, 0.25)), inside more, so gmsh refines a
+    wider shell round the tips (meshes.box.estimate_size corrects for it)."""
+    xb = body_coordinates(x, vesicle, dim)[:dim]
+    a = np.asarray(semi_axes(vesicle, dim), dtype=float)[:dim, None]
+    rho = np.sqrt(((xb / a) ** 2).sum(axis=0))
+    grad = np.sqrt(((xb / a**2) ** 2).sum(axis=0))
+    return np.abs(rho - 1) * rho / np.maximum(grad, 1e-12)
+
+
 def gmsh_distance_expr(vesicle, dim: int) -> str:
     """|distance| to the membrane as a gmsh MathEval expression (first-order estimate
     |ρ − 1| ρ / |∇ρ²|/2, exact for a sphere, accurate near the surface of an ellipsoid)."""

@@ -476,7 +476,12 @@ def estimate_size(cfg) -> dict:
     The volume integral is taken over the distance r to the initial membrane: the volume
     within r of a convex surface of area A and integrated mean curvature M is
     A r ± M r² + (4π/3) r³ outside/inside (Steiner; 2D: P r ± π r²), clipped to the vesicle
-    and to the box; A and M of the ellipse/ellipsoid by quadrature.  The box-boundary
+    and to the box; A and M of the ellipse/ellipsoid by quadrature.  gmsh is handed an
+    estimate of the distance (geometry.gmsh_distance) that reads short off the tips of a
+    slender vesicle, so the volume integral is multiplied by the ratio of the two on a grid
+    (:func:`_gmsh_distance_factor`): without it the cells of a slender vesicle came out 9-18%
+    low (2D axes (1, 0.3): -9.0%; 3D (1, 0.35, 0.35): -10.1%, (1, 0.25, 0.25): -18.0%), with
+    it within 2% (-0.6%, -0.4%, -1.9%).  The box-boundary
     integral is sampled on a grid of each face.  The constants were fitted by least squares
     (relative error) to 22 gmsh meshes from mesh_from_config (2D and 3D, band and uniform,
     2k-630k cells): cells within -2.8..+4.8% (2D) and -1.6..+2.3% (3D) of the fitted meshes,
@@ -555,6 +560,7 @@ def estimate_size(cfg) -> dict:
         mid = 0.5 * (r[1:] + r[:-1])
         vol_term = float(np.sum(np.diff(shell) * size(mid) ** -dim))
         vol_term += max(box_volume - shell[-1], 0.0) * h_b**-dim
+        vol_term *= _gmsh_distance_factor(cfg, L, size, h_b, band + ramp)
 
     # ---- boundary term ∮ h^-(d-1) dS on the box faces
     n_face = 64 if dim == 3 else 512
@@ -617,6 +623,32 @@ def estimate_size(cfg) -> dict:
     out.update({"volume_term": vol_term, "boundary_term": bnd_term, "membrane_area": area,
                 "membrane_mean_curvature_integral": curv, "box_volume": box_volume})
     return out
+
+
+def _gmsh_distance_factor(cfg, L, size, h_b, far, n=32) -> float:
+    """∫ size(d_gmsh)^-d dV / ∫ size(d)^-d dV over the box: how much more the mesh is refined
+    because gmsh sizes it by geometry.gmsh_distance, not the distance d the Steiner shells
+    use. Both integrals are midpoint sums on one n^d grid of the vesicle's bounding box grown
+    by ``far`` (clipped to the box), so their discretization error cancels in the ratio:
+    at n = 32 it is within 0.1% of n = 160 on the ellipsoids (1, 0.25, 0.25), factor 1.198,
+    and (1, 0.7, 0.7), 1.016. 1 for a sphere or circle, where the estimate is exact."""
+    v, dim = cfg.vesicle, int(cfg.mesh.dim)
+    a = np.asarray(geometry.semi_axes(v, dim), dtype=float)
+    if np.allclose(a, a[0]):
+        return 1.0
+    c = np.asarray(v.center[:dim], dtype=float)
+    lo, hi = np.maximum(c - a.max() - far, -L), np.minimum(c + a.max() + far, L)
+    if dim == 2:
+        n = 8 * n  # 2D grids are cheap: 256² points
+    axes = [lo[k] + (np.arange(n) + 0.5) / n * (hi[k] - lo[k]) for k in range(dim)]
+    X = np.zeros((3, n**dim))
+    for k, p in enumerate(np.meshgrid(*axes, indexing="ij")):
+        X[k] = p.ravel()
+    rest = (float(np.prod(2 * L)) - float(np.prod(hi - lo))) * h_b**-dim  # bulk cells beyond the grid
+    cell = float(np.prod((hi - lo) / n))
+    exact = np.sum(size(np.abs(geometry.signed_distance(X, v, dim, cutoff=far))) ** -dim) * cell + rest
+    gmsh_d = np.sum(size(geometry.gmsh_distance(X, v, dim)) ** -dim) * cell + rest
+    return float(gmsh_d / exact)
 
 
 #: peak RSS (bytes) of an implicit coupled step, a + b·N^e in the system's dof count N, per dim

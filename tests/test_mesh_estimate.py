@@ -121,3 +121,26 @@ def test_implicit_estimate_is_the_coupled_system(vdeg):
     e_p1 = estimate_size(config.load(shear, overrides=[*fine, "solver.coupling='implicit'",
                                                                           "mesh.velocity_degree=1"]))
     assert e_imp["memory_bytes"] >= e_p1["memory_bytes"]
+
+
+def test_slender_vesicle_counts_the_gmsh_distance():
+    """gmsh sizes the mesh by geometry.gmsh_distance, which reads short off the tips of a
+    slender ellipse: the estimate follows it (it was 9% low on this mesh without the factor)."""
+    cfg = config.load(overrides=["vesicle.axes=[1.0,0.3]"])
+    est = estimate_size(cfg)
+    msh, _, _ = mesh_from_config(MPI.COMM_WORLD, cfg)
+    assert est["cells"] == pytest.approx(msh.topology.index_map(msh.topology.dim).size_global, rel=0.04)
+
+
+def test_gmsh_distance_is_the_expression_gmsh_gets():
+    import numpy as np
+
+    from femvesicle import geometry
+    for dim, over in ((2, ["vesicle.axes=[1.0,0.3]", "vesicle.angle_deg=25"]),
+                      (3, ["mesh.dim=3", "vesicle.axes=[1.0,0.25,0.4]", "vesicle.center=[0.1,-0.2,0.05]"])):
+        v = config.load(overrides=over).vesicle
+        expr = geometry.gmsh_distance_expr(v, dim)
+        py = expr.replace("^", "**").replace("Sqrt", "np.sqrt").replace("Abs", "np.abs").replace("Max", "np.maximum")
+        X = np.random.default_rng(1).uniform(-1.5, 1.5, (3, 200))
+        got = eval(py, {"np": np, "x": X[0], "y": X[1], "z": X[2]})
+        assert np.allclose(geometry.gmsh_distance(X, v, dim), got, rtol=1e-12, atol=1e-14)
