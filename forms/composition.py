@@ -5,11 +5,13 @@ Pk × Pk (k = ``mesh.degree``, 1 or 2), with ζ = ζ_φ(φⁿ⁺¹) (φⁿ⁺¹ 
 
     (ζⁿ⁺¹ cⁿ⁺¹ − ζⁿ cⁿ)/Δt + ∇·(ζⁿ cⁿ uⁿ) = (1/Pe_Γ) ∇·( ζⁿ⁺¹ m(cⁿ) ∇ω_cⁿ⁺¹ )
 
-    ζⁿ⁺¹ ω_cⁿ⁺¹ = (1/Ca)(1/(2ε_φ)) κ' (ωⁿ⁺¹)² + Cs σ' ζⁿ⁺¹
+    ζⁿ⁺¹ ω_cⁿ⁺¹ = (1/Ca)(1/(2ε_φ)) κ' (ωⁿ⁺¹)² w(ζⁿ⁺¹) + Cs σ' ζⁿ⁺¹
                  + Cn η_c [ ζⁿ⁺¹ (f'(cⁿ) + f''(cⁿ)(cⁿ⁺¹ − cⁿ))/ε_c − ε_c ∇·(ζⁿ⁺¹ ∇cⁿ⁺¹) ]
 
 The first line is ∂/∂c of e_κσ = κ(c)ω²/(2ε_φ Ca) + Cs σ(c) ζ
-(``energy.coupling_density``) at cⁿ, explicit, as the paper has it; the f-terms are
+(``energy.coupling_density``) at cⁿ, explicit, as the paper has it, its bending part
+weighted by w(ζ) = ζ/(ζ + ζ_cut) (``energy.membrane_weight``: 1 on the membrane, 0 off
+it, where an unweighted κ'ω² drove c to O(100) through the δ-regularized rows); the f-terms are
 the Taylor linearization of f'(c) about cⁿ. Both derivatives are taken by UFL from
 the laws (``energy.d``), so an edited κ(c) or σ(c) needs no edit here. Explicit is
 also the stable choice for a concave law: a quadratic κ with κ'' < 0 taken
@@ -33,7 +35,8 @@ term ζⁿ⁺¹ f''(cⁿ) c v keep the bare ζ.  Consequences:
 - taking q = 1 in the first equation gives ∫ ζⁿ⁺¹ cⁿ⁺¹ = ∫ ζⁿ cⁿ exactly (up to
   the linear-solver tolerance), whatever δ: the conserved quantity is the
   unregularized ∫ζ_φ c;
-- where ζ = 0 the equations reduce to δΔω_c = 0 and δΔc = 0: ω_c and c are
+- where ζ = 0 the equations reduce to δΔω_c = 0 and δΔc = 0 (the bending source
+  is weighted by w(ζ) = 0 there): ω_c and c are
   harmonic extensions of their values near the membrane, so c stays within the
   range it has there (discrete maximum principle).  Regularizing the ω_c mass
   as well, (ζ + δ)ω_c, would instead give δω_c = −δ Cn η_c ε_c Δc off the
@@ -77,10 +80,14 @@ def chemical_potential(c, c_old, omega, z, v, phys, eps_phi, eps_c, delta, eta_c
     with s = f''(cⁿ) (``c_well = "taylor"``, the paper's Step 2) or s = WELL_STABILIZATION
     (``"stabilized"``: the slope is never negative, so the c system stays positive definite
     where cⁿ is in the spinodal range |cⁿ| < 1/√3; docs/composition.md).
-    e_κσ = ``energy.coupling_density`` at ζ = z, ω = ωⁿ⁺¹ (module docstring)."""
+    e_κσ = ``energy.coupling_density`` at ζ = z, ω = ωⁿ⁺¹ (module docstring), its bending
+    part κ'(cⁿ) ω²/(2ε_φ Ca) times ``energy.membrane_weight(z)``."""
     if c_well not in ("taylor", "stabilized"):
         raise ValueError(f"chemical_potential: c_well = {c_well!r} is not 'taylor' or 'stabilized'")
-    e1 = E.d(lambda s: E.coupling_density(s, omega, z, phys, eps_phi), c_old)
+    # the bending part weighted by membrane_weight(ζ) (its docstring: why), the surface part ∝ ζ already
+    e1 = (E.d(lambda s: E.bending_density(omega, s, phys, eps_phi), c_old) * E.membrane_weight(z)
+          + E.d(lambda s: E.coupling_density(s, omega, z, phys, eps_phi) - E.bending_density(omega, s, phys, eps_phi),
+                c_old))
     well = phys.Cn * eta_c * z / eps_c
     slope = fsecond(c_old) if c_well == "taylor" else WELL_STABILIZATION
     a = well * slope * c * v + phys.Cn * eta_c * eps_c * (z + delta) * ufl.inner(ufl.grad(c), ufl.grad(v))

@@ -133,6 +133,23 @@ def tension_density(c, phys, eps_c):
     return phys.Cs * sigma(c, phys.sigma_S) + phys.Cn * zeta(c, eps_c)
 
 
+#: ζ_φ at which membrane_weight is 1/2: where ζ_φ is below it the bending energy's c-derivative
+#: is switched off (forms.composition.chemical_potential). ζ_φ peaks at η/(2ε) ≈ 5 (ε = 0.1) on
+#: the membrane, where the weight is 1 − 2·10⁻⁵; editable here.
+ZETA_CUTOFF = 1e-4
+
+
+def membrane_weight(z, cutoff=None):
+    """w = ζ/(ζ + ζ_cut): 1 on the membrane, 0 where ζ_φ = 0. It weights the bending source
+    κ'(c) ω²/(2ε_φ Ca) of the ω_c row. Why: off the membrane the ω_c row reduces to
+    −Cn η_c ε_c δ Δc = κ' ω²/(2ε_φ Ca); ζ_φ vanishes there but a discrete ω does not
+    quite, so c ~ κ' ω² /(Ca Cn ε_c δ) (measured: c from −34 to 98 in the second Newton
+    iterate of a κ_B = 0.95, Ca = 0.035 step, with b̃ = −ω_c c + … at 10⁶), and the
+    coupled Newton iteration diverged at any Δt (docs/implicit.md, "Bending heterogeneity
+    at low Ca")."""
+    return z / (z + (ZETA_CUTOFF if cutoff is None else cutoff))
+
+
 def coupling_density(c, omega, z, phys, eps_phi):
     """κ(c) ω²/(2ε_φ Ca) + Cs σ(c) z: how the membrane energies depend on c at fixed
     φ (ζ_φ = z) and ω; its c-derivative is the bending and surface part of ζ ω_c."""

@@ -138,7 +138,8 @@ def test_matrix_matches_plain_ufl_form():
     a = z * c * q / dt * dx_t + ((z * m + d) * ufl.dot(ufl.grad(w), ufl.grad(q)) / p.Pe_Gamma
          + z * w * v - p.Cn * eta * (z * fpp * c * v / eps + eps * (z + d) * ufl.dot(ufl.grad(c), ufl.grad(v)))) * dx
     L = z * c0 * q / dt * dx_t + (z * c0 * ufl.dot(u, ufl.grad(q))
-         + (p.kappa_B - 1) / 2 * om**2 / (2 * eps) / p.Ca * v + p.Cs * (p.sigma_S - 1) / 2 * z * v
+         + (p.kappa_B - 1) / 2 * om**2 / (2 * eps) / p.Ca * z / (z + E.ZETA_CUTOFF) * v
+         + p.Cs * (p.sigma_S - 1) / 2 * z * v
          + p.Cn * eta * z * (fp - fpp * c0) * v / eps) * dx
     A = fem.petsc.assemble_matrix(fem.form(a))
     A.assemble()

@@ -3,6 +3,8 @@ adaptive time step (time.dt = "auto", femvesicle.timestep). Numbers measured are
 docs/coupled.md."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import ufl
@@ -363,3 +365,30 @@ def test_p1_velocity_survives_a_remesh(tmp_path):
     assert len(kept) >= 2 and log.count("remesh (gmsh)") == len(kept)
     for before, after in kept:
         assert abs(float(after) / float(before) - 1) < 1e-10, (before, after)
+
+
+def test_bending_heterogeneity_at_low_ca_first_step():
+    """Section 4.1's parameters (κ_B = 0.65, Ca = 0.035, Cn = 0.05, Pe_Γ = 1) on a coarse 2D
+    ellipse: the first step converges. The bending source κ'ω²/(2ε Ca) of the ω_c row is
+    weighted by energy.membrane_weight(ζ); unweighted, it drove c off the membrane (ζ ≈ 0)
+    to O(100) through the δ-regularized rows, and Newton diverged at any Δt (update 7.5 at
+    Δt = 10⁻⁵ here)."""
+    over = ["mesh.dim=2", "mesh.half_lengths=[2.0,2.0]", "vesicle.shape='ellipse'", "vesicle.axes=[1.0,0.565]",
+            "interface.eps_phi=0.1", "interface.eps_c=0.1", "mesh.h_membrane=0.2", "mesh.h_bulk=1.0",
+            "mesh.band_width=0.25", "mesh.velocity_degree=1", "solver.area='penalty'", "solver.coupled='direct'"]
+    v3 = Path(__file__).resolve().parent.parent / "configs" / "v3_small.toml"
+    cfg = config.load(v3, over)
+    assert (cfg.physics.kappa_B, cfg.physics.Ca, cfg.physics.Cn) == (0.65, 0.03, 0.05)
+    cfg = config.load(v3, [*over, "physics.Ca=0.035"])
+    from femvesicle.initial import initial_state
+    from femvesicle.meshes.box import mesh_from_config
+    msh, _, facets = mesh_from_config(COMM, cfg)
+    st = initial_state(msh, facets, cfg)
+    step = ImplicitCoupled(st, cfg)
+    step.advance(1e-5)
+    assert step.newton_its <= 10
+    # on the membrane c stays in its range (off it, in the tails |φ| > 0.999 of this h = 2ε
+    # mesh, it reaches 10: docs/implicit.md, "Bending heterogeneity at low Ca")
+    membrane = np.abs(st.phi.x.array) < 0.9
+    assert COMM.allreduce(float(np.abs(st.c.x.array[membrane]).max(initial=0.0)), op=MPI.MAX) <= 1.02
+    step.destroy()

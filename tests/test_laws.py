@@ -88,7 +88,10 @@ def central_difference(F, h=1e-4):
 def test_composition_chemical_potential_is_the_c_derivative(nonlinear_laws):
     """The ω_c row of the assembled composition system at (c = cⁿ, ω_c = 0) is minus the first
     variation δE/δc of the bending, surface and line energies at fixed φ, ω (the linearization
-    about cⁿ is exact there), with the κ'' and σ'' terms of the edited laws in the matrix."""
+    about cⁿ is exact there), with the κ'' and σ'' terms of the edited laws in the matrix. The
+    bending part's variation is weighted by energy.membrane_weight(ζ_φ) (1 on the membrane, 0
+    off it): it is the derivative along w·v, and differs from the unweighted one by less than
+    10⁻³ here (the tails |φ| → 1 of these smooth directions)."""
     cfg = make_cfg()
     st = ellipse_state(cfg)
     step = CompositionStep(st, cfg)
@@ -106,14 +109,18 @@ def test_composition_chemical_potential_is_the_c_derivative(nonlinear_laws):
     n_own = st.V.dofmap.index_map.size_local
     c0, c_h = st.c.x.array.copy(), fem.Function(st.V)
 
+    w = E.membrane_weight(E.zeta(st.phi, i.eps_phi))
     for v in directions(st.V):
-        def energy(h, v=v):
+        def energy(h, v=v, bending_weight=w):
             c_h.x.array[:] = c0 + h * v.x.array
-            return assemble((E.bending_density(st.omega, c_h, p, i.eps_phi)
+            c_w = st.c + h * bending_weight * v  # the bending energy's c moved along w·v
+            return assemble((E.bending_density(st.omega, c_w, p, i.eps_phi)
                              + E.surface_density(st.phi, c_h, p, i.eps_phi)
                              + E.line_density(st.phi, c_h, p, i.eps_phi, i.eps_c)) * dx)
         assembled = -COMM.allreduce(float(r.array_r[omega_c_dofs[:n_own]] @ v.x.array[:n_own]), op=MPI.SUM)
         assert assembled == pytest.approx(central_difference(energy), rel=1e-6)
+        unweighted = central_difference(lambda h, v=v: energy(h, v, bending_weight=1.0))
+        assert assembled == pytest.approx(unweighted, rel=1e-3)
     r.destroy()
     step.destroy()
 
