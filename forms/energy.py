@@ -135,8 +135,11 @@ def tension_density(c, phys, eps_c):
 
 #: ζ_φ at which membrane_weight is 1/2: where ζ_φ is below it the bending energy's c-derivative
 #: is switched off (forms.composition.chemical_potential). ζ_φ peaks at η/(2ε) ≈ 5 (ε = 0.1) on
-#: the membrane, where the weight is 1 − 2·10⁻⁵; editable here.
-ZETA_CUTOFF = 1e-4
+#: the membrane, where the weight is 0.998; w = 1/2 at |φ| ≈ 0.98 (ε = 0.1). It changes the
+#: c-derivative of the bending energy by 0.7-0.9 % at ε = 0.1 (tests/test_laws.py). 10⁻⁴ (0.03 %)
+#: left c at 5-9 in the tails |φ| > 0.99 and a 2D V3 run at Ca = 1 failed at t = 0.35; 10⁻²
+#: keeps them within 1.35 and the run goes on (docs/implicit.md). Editable here.
+ZETA_CUTOFF = 1e-2
 
 
 def membrane_weight(z, cutoff=None):

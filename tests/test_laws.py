@@ -90,8 +90,8 @@ def test_composition_chemical_potential_is_the_c_derivative(nonlinear_laws):
     variation δE/δc of the bending, surface and line energies at fixed φ, ω (the linearization
     about cⁿ is exact there), with the κ'' and σ'' terms of the edited laws in the matrix. The
     bending part's variation is weighted by energy.membrane_weight(ζ_φ) (1 on the membrane, 0
-    off it): it is the derivative along w·v, and differs from the unweighted one by less than
-    10⁻³ here (the tails |φ| → 1 of these smooth directions)."""
+    off it): it is the derivative along w·v, and differs from the unweighted one by 0.7-0.9 %
+    here, at ε = 0.1 (the outer profile |φ| ≳ 0.98 of these smooth directions)."""
     cfg = make_cfg()
     st = ellipse_state(cfg)
     step = CompositionStep(st, cfg)
@@ -119,8 +119,10 @@ def test_composition_chemical_potential_is_the_c_derivative(nonlinear_laws):
                              + E.line_density(st.phi, c_h, p, i.eps_phi, i.eps_c)) * dx)
         assembled = -COMM.allreduce(float(r.array_r[omega_c_dofs[:n_own]] @ v.x.array[:n_own]), op=MPI.SUM)
         assert assembled == pytest.approx(central_difference(energy), rel=1e-6)
-        unweighted = central_difference(lambda h, v=v: energy(h, v, bending_weight=1.0))
-        assert assembled == pytest.approx(unweighted, rel=1e-3)
+        # the weight's size: the bending part alone, weighted against unweighted
+        bending = [assemble(E.d(lambda s: E.bending_density(st.omega, s, p, i.eps_phi), st.c) * bw * v * dx)
+                   for bw in (w, 1.0)]
+        assert bending[0] == pytest.approx(bending[1], rel=0.015)
     r.destroy()
     step.destroy()
 
