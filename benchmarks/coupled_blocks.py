@@ -65,13 +65,7 @@ def first_jacobian(comm, dim: int, h: float, eps: float, dt: float, Ca: float | 
     mesh, _, ft = mesh_from_config(comm, cfg)
     st = initial_state(mesh, ft, cfg)
     step = ImplicitCoupled(st, cfg)
-    s = step.system
-    step.dt.value = dt
-    s.gather(step.w)
-    step.w.x.scatter_forward()
-    step._b()
-    s.assemble_matrix()
-    s.assemble_rhs()
+    step.linearize(dt)
     return cfg, step
 
 

@@ -38,11 +38,7 @@ def main(dim: int) -> None:
     st = initial_state(mesh, ft, cfg)
     step = ImplicitCoupled(st, cfg)
     s = step.system
-    step.dt.value = 0.02
-    s.gather(step.w)
-    step.w.x.scatter_forward()
-    step._b()
-    s.assemble_matrix()
+    step.linearize(0.02)
     ai, aj, av = s.A.getValuesCSR()
     M = sp.csr_matrix((av, aj, ai), shape=s.A.getSize())
     print(f"{dim}D: {M.shape[0]} dofs, {M.nnz} nonzeros ({M.nnz / M.shape[0]:.0f} per row)")

@@ -288,6 +288,23 @@ class ImplicitCoupled:
     def area(self) -> float:
         return self._sum(self._S)
 
+    def _start(self, dt: float) -> None:
+        """Δt, the projection b̃ of the State, and the iterate w at the State (u on the walls:
+        the wall velocity): what every step starts from."""
+        self.dt.value = dt
+        self._b()
+        self.system.gather(self.w)
+        fem.set_bc(self.w.vector, [self._wall_bc])
+        self.w.x.scatter_forward()
+
+    def linearize(self, dt: float) -> None:
+        """The first linear system of a step of length dt from the State: J(w) δw = −F(w) with w
+        at the State, assembled into ``system.A`` and ``system.b`` (what the preconditioner
+        benchmarks and tests solve). The State is not changed."""
+        self._start(dt)
+        self.system.assemble_matrix()
+        self.system.assemble_rhs()
+
     def advance(self, dt: float) -> Record:
         """One step n → n+1 of length dt: the fully implicit coupled system solved by
         Newton with the exact (UFL) Jacobian or by the Anderson-accelerated chord
@@ -295,13 +312,9 @@ class ImplicitCoupled:
         Raises SolverError with the State untouched."""
         t0 = time.perf_counter()
         s, sys, Re = self.state, self.system, self.cfg.physics.Re
-        self.dt.value = dt
-        self._b()
+        self._start(dt)
         mass = self._sum(self._zc_n)
         tau_pen = E.area_tension(self.area(), s.S0, self.cfg.physics.M_s)
-        sys.gather(self.w)  # the iterate starts at the State (u on the walls: the wall velocity)
-        fem.set_bc(self.w.vector, [self._wall_bc])
-        self.w.x.scatter_forward()
         start = self.w.x.array.copy()
         self._predict(start, dt)
         measure = self._change_measure()

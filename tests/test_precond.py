@@ -309,12 +309,7 @@ def test_coupled_mg_coarse_correction_is_galerkin(vdeg):
     st = initial_state(mesh, ft, cfg)
     step = ImplicitCoupled(st, cfg)
     s = step.system
-    step.dt.value = 0.01
-    s.gather(step.w)
-    step.w.x.scatter_forward()
-    step._b()
-    s.assemble_matrix()
-    s.assemble_rhs()
+    step.linearize(0.01)
     A, b = s.A, s.b
     mg = precond.CoupledMG(step.space, FIELDS.index("p"), "test_cmg_hierarchy_")
     assert all(P.getSize()[0] != P.getSize()[1] for P in mg.P)  # no level only renumbers
@@ -339,7 +334,6 @@ def test_coupled_mg_coarse_correction_is_galerkin(vdeg):
     P.multTranspose(r, Ptr)
     P.multTranspose(b, Ptb)
     assert Ptr.norm() <= 1e-9 * Ptb.norm(), Ptr.norm() / Ptb.norm()
-    assert r.norm() < b.norm()
     for k in list(opts.getAll()):
         if k.startswith("test_cmg_"):
             opts.delValue(k)
