@@ -105,6 +105,9 @@ class PhysicsConfig:
     Cs: float = key(27.0, "surface tension / viscous (Cs_Γ)", ge=0)
     kappa_B: float = key(1.0, "bending rigidity ratio κ_B = κ_ld/κ_lo", gt=0)
     sigma_S: float = key(1.0, "surface tension ratio σ_S = σ_ld/σ_lo", gt=0)
+    c_saturation: float = key(0.0, "κ(c) and σ(c) read c on [−1, 1] and saturate it outside, within 1 + "
+                              "c_saturation (forms/energy.py saturate; docs/choices.md); 0: the paper's linear laws "
+                              "extrapolated", ge=0)
     M_s: float = key(2000.0, "area penalty (M_s/2)(S − S₀)²/S₀", ge=0)
     xi: float = key(1.0, "inextensibility regularization ξ; not given in the paper: docs/choices.md", gt=0)
     gamma: float = key(1.0, "shear rate γ")

@@ -30,6 +30,35 @@ def f(s):
     return (1 - s**2) ** 2 / 4
 
 
+SATURATION_CAP = 20.0
+
+
+def saturate(c, delta):
+    """c on [−1, 1]; outside, ±(1 + δ tanh((|c| − 1)/δ)), which stays within 1 + δ (twice
+    continuously differentiable at ±1); δ = 0: c itself.
+
+    κ(c) and σ(c) read c through it (``kappa_of``, ``sigma_of``; physics.c_saturation = δ). The paper's laws are defined
+    for the composition range [−1, 1]; extrapolated linearly they reach κ = 0 at
+    c = (1 + κ_B)/(1 − κ_B) (1.67 for κ_B = 0.25), beyond which the bending energy is unbounded
+    below, and at the paper's low Ca the bending drive does push c past 1 at the tips
+    (docs/implicit.md, "Bending heterogeneity at low Ca")."""
+    if not delta:
+        return c
+    if isinstance(c, ufl.core.expr.Expr):
+        # tanh's argument capped at 20 (tanh = 1 − 8·10⁻¹⁸ there): UFL differentiates tanh as
+        # 2cosh(y)/(cosh(2y) + 1), inf/inf = NaN once cosh overflows (c ≳ 1 + 355δ, which a
+        # diverging Newton iterate reaches in the tails)
+        up = ufl.min_value((c - 1) / delta, SATURATION_CAP)
+        down = ufl.max_value((c + 1) / delta, -SATURATION_CAP)
+        return ufl.conditional(ufl.gt(c, 1), 1 + delta * ufl.tanh(up),
+                               ufl.conditional(ufl.lt(c, -1), -1 + delta * ufl.tanh(down), c))
+    import numpy as np
+    c = np.asarray(c)
+    r = np.real(c)
+    return np.where(r > 1, 1 + delta * np.tanh((c - 1) / delta),
+                    np.where(r < -1, -1 + delta * np.tanh((c + 1) / delta), c))
+
+
 def kappa(c, kappa_B):
     """Bending rigidity κ(c) = (1 + c)/2 · κ_B + (1 − c)/2 (κ_lo = 1, κ_ld = κ_B)."""
     return (1 + c) / 2 * kappa_B + (1 - c) / 2
@@ -38,6 +67,16 @@ def kappa(c, kappa_B):
 def sigma(c, sigma_S):
     """Surface tension σ(c) = (1 + c)/2 · σ_S + (1 − c)/2."""
     return (1 + c) / 2 * sigma_S + (1 - c) / 2
+
+
+def kappa_of(c, phys):
+    """κ as the energy reads it: kappa(saturate(c, physics.c_saturation), κ_B)."""
+    return kappa(saturate(c, phys.c_saturation), phys.kappa_B)
+
+
+def sigma_of(c, phys):
+    """σ as the energy reads it: sigma(saturate(c, physics.c_saturation), σ_S)."""
+    return sigma(saturate(c, phys.c_saturation), phys.sigma_S)
 
 
 def mu(phi, mu_ratio):
@@ -115,7 +154,7 @@ def omega_variation(phi, X, r, eps, eta=ETA):
 # ------------------------------------------------------------ energy densities
 def bending_density(omega, c, phys, eps):
     """e_bend = κ(c) ω²/(2ε_φ Ca): the model's bending energy density."""
-    return kappa(c, phys.kappa_B) * omega**2 / (2 * eps) / phys.Ca
+    return kappa_of(c, phys) * omega**2 / (2 * eps) / phys.Ca
 
 
 def bending_sharp_density(omega, c, phys, eps, eta=ETA):
@@ -125,12 +164,12 @@ def bending_sharp_density(omega, c, phys, eps, eta=ETA):
     ∫ω²/(2ε) dr = η² (2√2/3) H²/2 = η H²/2 (η·2√2/3 = 1): dividing by η gives
     ∫κH²/2 dS, i.e. 8πκ for a sphere and πκ/R for a circle of radius R.
     """
-    return kappa(c, phys.kappa_B) * omega**2 / (2 * eps * eta)
+    return kappa_of(c, phys) * omega**2 / (2 * eps * eta)
 
 
 def tension_density(c, phys, eps_c):
     """Cs σ(c) + Cn ζ_c(c): the surface and line energies per unit ζ_φ (their ∂/∂ζ_φ)."""
-    return phys.Cs * sigma(c, phys.sigma_S) + phys.Cn * zeta(c, eps_c)
+    return phys.Cs * sigma_of(c, phys) + phys.Cn * zeta(c, eps_c)
 
 
 #: ζ_φ at which membrane_weight is 1/2: where ζ_φ is below it the bending energy's c-derivative
@@ -156,12 +195,13 @@ def membrane_weight(z, cutoff=None):
 def coupling_density(c, omega, z, phys, eps_phi):
     """κ(c) ω²/(2ε_φ Ca) + Cs σ(c) z: how the membrane energies depend on c at fixed
     φ (ζ_φ = z) and ω; its c-derivative is the bending and surface part of ζ ω_c."""
-    return kappa(c, phys.kappa_B) * omega**2 / (2 * eps_phi) / phys.Ca + phys.Cs * sigma(c, phys.sigma_S) * z
+    return (kappa_of(c, phys) * omega**2 / (2 * eps_phi) / phys.Ca
+            + phys.Cs * sigma_of(c, phys) * z)
 
 
 def surface_density(phi, c, phys, eps_phi):
     """Cs σ(c) ζ_φ."""
-    return phys.Cs * sigma(c, phys.sigma_S) * zeta(phi, eps_phi)
+    return phys.Cs * sigma_of(c, phys) * zeta(phi, eps_phi)
 
 
 def line_density(phi, c, phys, eps_phi, eps_c):

@@ -14,6 +14,7 @@ from mpi4py import MPI
 from femvesicle import config
 from femvesicle.coupled import ImplicitCoupled
 from femvesicle.initial import set_omega
+from femvesicle.forms import energy as E
 from femvesicle.forms.coupled import FIELDS
 from femvesicle.io import read_csv
 from femvesicle.run import run
@@ -392,3 +393,42 @@ def test_bending_heterogeneity_at_low_ca_first_step():
     membrane = np.abs(st.phi.x.array) < 0.9
     assert COMM.allreduce(float(np.abs(st.c.x.array[membrane]).max(initial=0.0)), op=MPI.MAX) <= 1.02
     step.destroy()
+
+
+def test_saturated_laws_carry_low_ca_bending_heterogeneity():
+    """Section 4.1's parameters at Ca = 0.1 on a coarse 2D ellipse (h = 2ε), Δt = 2·10⁻⁴. With
+    the linear laws extrapolated (physics.c_saturation = 0), the bending drive pushes c in the
+    outer profile 0.9 < |φ| < 0.99 to 3.6 in two steps, and Newton diverges in the third: its
+    iterates carry c to O(10) there, where κ(c) < 0 (κ = 0 at c = 4.7 for κ_B = 0.65) and the
+    bending energy is unbounded below. Read through saturate(c, 0.1), κ stays ≥ κ(1.1) > 0: 40
+    steps converge and c at the tips stays within 1.2 (docs/choices.md, "κ(c) and σ(c) outside
+    [−1, 1]")."""
+    from femvesicle.initial import initial_state
+    from femvesicle.meshes.box import mesh_from_config
+    over = ["mesh.dim=2", "mesh.half_lengths=[2.0,2.0]", "vesicle.shape='ellipse'", "vesicle.axes=[1.0,0.565]",
+            "interface.eps_phi=0.1", "interface.eps_c=0.1", "mesh.h_membrane=0.2", "mesh.h_bulk=1.0",
+            "mesh.band_width=0.25", "mesh.velocity_degree=1", "solver.area='penalty'", "physics.Ca=0.1"]
+    v3 = Path(__file__).resolve().parent.parent / "configs" / "v3_small.toml"
+
+    def advance_steps(delta, steps):
+        cfg = config.load(v3, [*over, f"physics.c_saturation={delta}"])
+        msh, _, facets = mesh_from_config(COMM, cfg)
+        st = initial_state(msh, facets, cfg)
+        step = ImplicitCoupled(st, cfg)
+        try:
+            for _ in range(steps):
+                step.advance(2e-4)
+                st.step, st.t = st.step + 1, st.t + 2e-4
+        finally:
+            step.destroy()
+        phi, c = st.phi.x.array, st.c.x.array
+        outer = (np.abs(phi) > 0.9) & (np.abs(phi) < 0.99)
+        kappa_min = COMM.allreduce(float(E.kappa_of(c[outer], cfg.physics).min(initial=np.inf)), op=MPI.MIN)
+        tips = COMM.allreduce(float(c[np.abs(phi) < 0.9].max(initial=-np.inf)), op=MPI.MAX)
+        return kappa_min, tips
+
+    with pytest.raises(SolverError):
+        advance_steps(0.0, 6)
+    kappa_saturated, tips = advance_steps(0.1, 40)
+    assert kappa_saturated >= E.kappa(1.1, 0.65) > 0
+    assert 1.0 < tips <= 1.2, tips

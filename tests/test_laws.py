@@ -47,12 +47,12 @@ def nonlinear_laws(monkeypatch):
     monkeypatch.setattr(E, "sigma", sigma_smooth)
 
 
-def ellipse_state(cfg, n=40):
+def ellipse_state(cfg, n=40, c_amplitude=1.0):
     msh = mesh.create_rectangle(COMM, [[-1.5, -1.5], [1.5, 1.5]], [n, n])
     st = State.on_mesh(msh)
     eps = cfg.interface.eps_phi
     st.phi.interpolate(lambda x: phi_profile(geometry.signed_distance(x, cfg.vesicle, 2), eps))
-    st.c.interpolate(lambda x: np.tanh((x[0] - 0.2) / (math.sqrt(2) * cfg.interface.eps_c)))
+    st.c.interpolate(lambda x: c_amplitude * np.tanh((x[0] - 0.2) / (math.sqrt(2) * cfg.interface.eps_c)))
     set_omega(st, cfg, method="projection")
     set_reference_area(st, cfg)
     return st
@@ -92,8 +92,57 @@ def test_composition_chemical_potential_is_the_c_derivative(nonlinear_laws):
     bending part's variation is weighted by energy.membrane_weight(ζ_φ) (1 on the membrane, 0
     off it): it is the derivative along w·v, and differs from the unweighted one by 0.7-0.9 %
     here, at ε = 0.1 (the outer profile |φ| ≳ 0.98 of these smooth directions)."""
-    cfg = make_cfg()
-    st = ellipse_state(cfg)
+    check_chemical_potential(make_cfg(), weight_effect=0.015)
+
+
+def test_saturated_laws_chemical_potential_is_the_c_derivative():
+    """The same with the paper's linear laws read through saturate(c, 0.1) and c spanning
+    [−1.8, 1.8], so that the directions cross c = ±1, where the saturation starts, and reach
+    where it has flattened κ and σ (their c-derivative there is sech²((|c| − 1)/δ) of the
+    linear one)."""
+    cfg = make_cfg(c_saturation=0.1)
+    st = check_chemical_potential(cfg, c_amplitude=1.8)
+    c = st.c.x.array
+    assert (c > 1.5).any() and (c < -1.5).any() and (np.abs(c) < 1).any()
+
+
+def test_saturate_is_c_on_its_range_and_bounded_outside():
+    """saturate(c, δ): c on [−1, 1], within 1 + δ outside, value and slope continuous at ±1 (the
+    slope 1 on both sides), odd; the UFL expression and the numeric one agree. Through it κ stays
+    positive where the linear law is negative (κ_B = 0.25: κ = 0 at c = 5/3)."""
+    delta = 0.1
+    c = np.linspace(-4.0, 4.0, 801)
+    s = E.saturate(c, delta)
+    inside = np.abs(c) <= 1
+    assert np.array_equal(s[inside], c[inside])
+    assert np.abs(s).max() <= 1 + delta and np.abs(s).max() > 1 + 0.99 * delta
+    assert np.allclose(E.saturate(-c, delta), -s, atol=1e-15)
+    for edge in (-1.0, 1.0):
+        for side in (-1e-7, 1e-7):
+            assert E.d(E.saturate, np.array(edge + side), delta) == pytest.approx(1.0, abs=1e-6)
+            assert E.saturate(np.array(edge + side), delta) == pytest.approx(edge + side, abs=1e-12)
+    assert E.saturate(c, 0.0) is c  # δ = 0: the paper's laws
+    msh = mesh.create_interval(COMM, 40, [-4.0, 4.0])
+    V = fem.FunctionSpace(msh, ("Lagrange", 1))
+    ch = fem.Function(V)
+    ch.interpolate(lambda x: x[0])
+    assert assemble(E.saturate(ch, delta) ** 2 * ufl.dx) == pytest.approx(
+        assemble(ufl.conditional(ufl.lt(abs(ch), 1), ch, 0) ** 2 * ufl.dx)
+        + 2 * np.trapz(E.saturate(np.linspace(1, 4, 30001), delta) ** 2, np.linspace(1, 4, 30001)), rel=1e-4)
+    # far out, where an iterate of a diverging Newton step can put c, the derivatives stay finite
+    # (UFL's tanh' is 2cosh(y)/(cosh(2y) + 1): NaN once cosh overflows, unless y is capped)
+    far = fem.Function(V)
+    far.interpolate(lambda x: 125 * x[0])
+    for order in (1, 2):
+        assert np.isfinite(assemble(E.d(lambda s: E.saturate(s, delta), far, order=order) * ufl.dx))
+    phys = make_cfg(kappa_B=0.25, sigma_S=0.25, c_saturation=delta).physics
+    assert E.kappa(3.0, 0.25) < 0 and E.sigma(3.0, 0.25) < 0
+    assert E.kappa_of(np.array(3.0), phys) >= E.kappa(1 + delta, 0.25) > 0
+    assert E.sigma_of(np.array(3.0), phys) > 0
+
+
+def check_chemical_potential(cfg, c_amplitude=1.0, weight_effect=None):
+    st = ellipse_state(cfg, c_amplitude=c_amplitude)
     step = CompositionStep(st, cfg)
     step.assemble(1e-3)
     p, i = cfg.physics, cfg.interface
@@ -120,11 +169,13 @@ def test_composition_chemical_potential_is_the_c_derivative(nonlinear_laws):
         assembled = -COMM.allreduce(float(r.array_r[omega_c_dofs[:n_own]] @ v.x.array[:n_own]), op=MPI.SUM)
         assert assembled == pytest.approx(central_difference(energy), rel=1e-6)
         # the weight's size: the bending part alone, weighted against unweighted
-        bending = [assemble(E.d(lambda s: E.bending_density(st.omega, s, p, i.eps_phi), st.c) * bw * v * dx)
-                   for bw in (w, 1.0)]
-        assert bending[0] == pytest.approx(bending[1], rel=0.015)
+        if weight_effect is not None:
+            bending = [assemble(E.d(lambda s: E.bending_density(st.omega, s, p, i.eps_phi), st.c) * bw * v * dx)
+                       for bw in (w, 1.0)]
+            assert bending[0] == pytest.approx(bending[1], rel=weight_effect)
     r.destroy()
     step.destroy()
+    return st
 
 
 def test_bending_term_of_g_is_the_chain_rule_through_omega(nonlinear_laws):
