@@ -118,6 +118,7 @@ class StepControl:
         self.test_u = p.Re >= RE_ALGEBRAIC
         self.last_u_error = float("nan")  # ‖e_u‖∞/U / tol of the last estimate
         self.last_c_error = float("nan")  # ‖(1 − φ²)² e_c‖∞ / tol of the last estimate
+        self.last_phi_error = float("nan")  # ‖e_φ‖∞ / tol of the last estimate
         self.energy = EnergyMonitor(state, cfg) if self.auto and p.flow != "shear" else None
         self._hist = []  # (φ, c, u, Δt) of the last two accepted steps, newest last
         self.accepted = self.rejected = 0
@@ -163,7 +164,7 @@ class StepControl:
         (phi_nm, c_nm, u_nm, _), (phi_n, c_n, u_n, dt_old) = self._hist
         w, r = dt / (dt + dt_old), dt / dt_old
         phi, c, u = self._owned()
-        err = self._norm(w * (phi - phi_n - r * (phi_n - phi_nm))) / self.tol
+        err = self.last_phi_error = self._norm(w * (phi - phi_n - r * (phi_n - phi_nm))) / self.tol
         if c_nm is not None and c_n is not None:
             self.last_c_error = self._norm((1.0 - phi**2) ** 2 * w * (c - c_n - r * (c_n - c_nm))) / self.tol
             err = max(err, self.last_c_error)
@@ -173,6 +174,15 @@ class StepControl:
             if self.test_u:
                 err = max(err, self.last_u_error)
         return err
+
+    def _parts(self) -> str:
+        """Which field set the last estimate: its parts, each / tol (u when it is tested)."""
+        parts = [f"phi {self.last_phi_error:.3g}"]
+        if not math.isnan(self.last_c_error):
+            parts.append(f"c {self.last_c_error:.3g}")
+        if self.test_u and not math.isnan(self.last_u_error):
+            parts.append(f"u {self.last_u_error:.3g}")
+        return ", ".join(parts)
 
     def _reseed(self, dt: float) -> None:
         """The history after the untested step that follows a reset: the state it reached
@@ -218,7 +228,7 @@ class StepControl:
         if reason is None:
             err = None if self._untested else self.error(dt)  # (the energy test stays)
             if err is not None and err > 1.0 and dt > self.dt_min * (1 + 1e-12):
-                reason = f"error estimate {err:.3g} × tol"
+                reason = f"error estimate {err:.3g} × tol ({self._parts()})"
             elif err is not None and err > 1.0 and not self._warned:
                 self._warned = True
                 log.warning("t = %.6g: error estimate %.3g × tol at dt = time.dt_min = %g; accepted (lower "

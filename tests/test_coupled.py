@@ -254,6 +254,7 @@ def test_error_estimate_reads_c_on_the_membrane_only():
     expected = dt / (dt + dt_old) * COMM.allreduce(float((weight * jump)[:n].max()), op=MPI.MAX) / cfg.time.tol
     assert rec is None and "error estimate" in reason
     assert ctrl.last_c_error == pytest.approx(expected, rel=1e-9) and expected > 10
+    assert f"c {ctrl.last_c_error:.3g}" in reason and ctrl.last_phi_error < 1e-3  # the log names c
     assert np.array_equal(st.c.x.array, before)
 
 
