@@ -10,7 +10,8 @@ Exit codes (README, "Long runs"):
      more than RESUME_KEYS, no checkpoint to resume from
   3  a solver failed or the fields became non-finite; the rows written so far are kept and a
      checkpoint of the last good state is in RUN_DIR/checkpoints/
-  4  interrupted by SIGTERM, SIGINT or SIGUSR1: the current step was finished and a checkpoint written;
+  4  interrupted by SIGTERM, SIGINT or SIGUSR1: the current step was finished (a coupled step
+     is abandoned within one iteration) and a checkpoint written;
      continue with ``femvesicle run --resume RUN_DIR``
   5  an output or checkpoint file could not be written or read (disk full, every checkpoint
      corrupt, ...); the message names it; earlier checkpoints stay valid

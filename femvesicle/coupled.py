@@ -99,7 +99,8 @@ from femvesicle.forms.composition import quadrature_degrees
 from femvesicle.forms.membrane import b_expression, quadrature_degree
 from femvesicle.membrane import is_periodic, phase_space
 from femvesicle.precond import COUPLED_MG, COUPLED_MG_P1, CoupledMG
-from femvesicle.solvers import DIRECT, LinearSystem, Projector, Record, SolverError, lagged_lu
+from femvesicle.solvers import (DIRECT, LinearSystem, Projector, Record, SolverError, StepInterrupted,
+                                check_interrupt, lagged_lu)
 
 log = logging.getLogger("femvesicle")
 
@@ -324,7 +325,7 @@ class ImplicitCoupled:
         if self.mode == "anderson":
             try:
                 rec, k, tau_S = self._anderson(tau_pen, measure, n_max, dt)
-            except SolverError:
+            except (SolverError, StepInterrupted):
                 self._jac_dt = None  # the retry refactors
                 raise
         else:
@@ -407,6 +408,7 @@ class ImplicitCoupled:
         rec = Record()
         previous = np.inf
         for k in range(n_max):
+            check_interrupt(f"coupled Newton iteration {k + 1}")
             self.tau.value = tau_pen + tau_S
             rec = rec + self._newton_step()
             if self.multiplier:
@@ -442,6 +444,7 @@ class ImplicitCoupled:
         newton, newton_its = False, 0  # after a divergence: Newton (a Jacobian at every iterate) for the rest of the step
         x_start = np.append(self.w.x.array, tau_S)  # where a divergence goes on by Newton from
         for k in range(n_max):
+            check_interrupt(f"coupled Anderson iteration {k + 1}")
             if refresh:
                 if best_x is not None:  # restart from the best iterate
                     self.w.x.array[:], tau_S = best_x[:-1], best_x[-1]

@@ -30,8 +30,12 @@ Long runs (README, "Long runs").
 - :func:`resume` continues from the newest checkpoint that verifies (a corrupt one is put
   aside and the previous one used), with the run folder's config.toml; ``--set`` may change
   only :data:`RESUME_KEYS`.
-- SIGTERM, SIGINT and SIGUSR1 (agreed over the ranks after every step) stop the run after
-  the current step with a checkpoint: :class:`Interrupted`. A second SIGINT aborts at once.
+- SIGTERM, SIGINT and SIGUSR1 (agreed over the ranks after every step and every rejected
+  attempt) stop the run after the current step with a checkpoint: :class:`Interrupted`. The
+  coupled step's nonlinear iterations also check once an iteration (one allreduce): a signal
+  during a step abandons it, the State untouched, and the checkpoint is of the step before,
+  so a 3D step of minutes does not keep a batch system's SIGTERM waiting. A second SIGINT
+  aborts at once.
   (Open MPI's mpirun forwards SIGUSR1 to the ranks as it is; SIGTERM it forwards with a
   SIGKILL 1 s later, odls_base_sigkill_timeout, and then exits with 1.)
 - A solver failure or non-finite fields: the last good State (before the failed step) is
@@ -58,7 +62,8 @@ from femvesicle.diagnostics import Diagnostics
 from femvesicle.initial import initial_state
 from femvesicle.io import CHECKPOINT_DIR, Resume, RunWriter, check_output_dir, fields_name, logger, setup_logging
 from femvesicle.progress import Progress
-from femvesicle.solvers import SolverError
+from femvesicle import solvers as _solvers
+from femvesicle.solvers import SolverError, StepInterrupted
 from femvesicle.timestep import Snapshot, StepControl
 
 #: the keys a ``--set`` may change on resume ("section.*": every key of the section): the end
@@ -337,14 +342,25 @@ class _Run:
         """Steps to time.t_end from (k, t, j). Fixed Δt: n = ⌈t_end/Δt⌉ steps, output every
         output.every. time.dt = "auto": StepControl chooses Δt and rejects steps; the steps up
         to the next output time k·output.interval (or t_end) are evened out to land on it.
-        After each step: output, re-mesh, checkpoint (output.checkpoint_every), signals."""
+        After each step: output, re-mesh, checkpoint (output.checkpoint_every), signals; a
+        signal during a step abandons it (the nonlinear iterations check for one), and the
+        checkpoint is then of the step before."""
+        self._signals(signals, writer)
+        if signals is not None:  # a signal during a step abandons it (solvers.check_interrupt)
+            comm = self.state.comm
+            _solvers.set_interrupt(lambda: signals.agreed(comm) != 0)
+        try:
+            self._steps(writer, bar, signals)
+        finally:
+            _solvers.set_interrupt(None)
+
+    def _steps(self, writer, bar, signals) -> None:
         cfg, ctrl = self.cfg, self.control
         t_end, auto, interval = cfg.time.t_end, cfg.time.auto, cfg.output.interval
         n = self.n_steps()
         every_ck = cfg.output.checkpoint_every
         reinit = cfg.interface.reinit_every
         k, t, j = self.k, self.t, self.j
-        self._signals(signals, writer)
         while (t < t_end and t_end - t > 1e-12 * t_end) if auto else k < n:
             if auto:  # equal steps up to the next output time: no short step before it
                 target = min(j * interval, t_end)
@@ -354,11 +370,18 @@ class _Run:
             snap = None if auto else Snapshot(self.state, self.steps)  # auto: attempt() keeps its own
             try:
                 rec, rejected = ctrl.attempt(self.steps, dt)
+            except StepInterrupted as e:
+                if snap is not None:
+                    snap.restore()
+                logger.warning("%s: step %d (t = %.9g → %.9g) abandoned", e, k + 1, t, t + dt)
+                self._signals(signals, writer)  # the checkpoint of step k, then Interrupted
+                raise
             except SolverError as e:
                 if snap is not None:
                     snap.restore()
                 self._fail(writer, e)
             if rejected:
+                self._signals(signals, writer)  # also between the attempts of a rejection cascade
                 continue
             state = self.state
             if not state.all_finite():  # steps refuse NaN solves; this guards the rest

@@ -22,6 +22,30 @@ class SolverError(RuntimeError):
     """A linear solve did not converge (PETSc converged reason <= 0) or produced NaN."""
 
 
+class StepInterrupted(Exception):
+    """A stop signal arrived during a step: the step was abandoned with the State untouched
+    (not a failure: the run checkpoints the last finished step and stops)."""
+
+
+#: Set by femvesicle.run while its signal handlers are installed: returns True, the same on
+#: every rank, once a stop signal was received (an allreduce). None outside a run.
+_interrupt = None
+
+
+def set_interrupt(check) -> None:
+    """Install (or, with None, remove) the check :func:`check_interrupt` calls."""
+    global _interrupt
+    _interrupt = check
+
+
+def check_interrupt(where: str) -> None:
+    """Raise StepInterrupted if a stop signal was received (collective: every rank of the
+    State's communicator must call it at the same point). The nonlinear iterations call it
+    once an iteration, so that SIGTERM ends a step of minutes within one iteration."""
+    if _interrupt is not None and _interrupt():
+        raise StepInterrupted(f"stop signal during {where}")
+
+
 REASONS = {v: k for k, v in vars(PETSc.KSP.ConvergedReason).items() if isinstance(v, int)}
 
 @dataclass

@@ -58,7 +58,7 @@ from dolfinx import fem
 from mpi4py import MPI
 
 from femvesicle.forms import energy as E
-from femvesicle.solvers import SolverError
+from femvesicle.solvers import SolverError, StepInterrupted
 
 log = logging.getLogger("femvesicle")
 
@@ -224,6 +224,9 @@ class StepControl:
             reason = None if self.state.all_finite() else "non-finite fields"
         except SolverError as e:
             rec, reason = None, f"solver failed ({e})"
+        except StepInterrupted:
+            snap.restore()  # no trace of the abandoned step
+            raise
         err = None
         if reason is None:
             err = None if self._untested else self.error(dt)  # (the energy test stays)

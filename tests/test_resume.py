@@ -411,6 +411,49 @@ def test_failure_mid_step_checkpoint_is_the_last_good_state(shared_tmp, monkeypa
     same_diagnostics(shared_tmp / "fail", ref.out, 1e-8 if MPI.COMM_WORLD.size > 1 else 1e-12, how)
 
 
+@pytest.mark.mpi
+@pytest.mark.parametrize("mode", ["direct", "anderson"])
+def test_signal_during_a_coupled_step_abandons_it(shared_tmp, monkeypatch, mode):
+    """SIGUSR1 to rank 0 in the middle of a coupled step (its second nonlinear iteration): the
+    ranks agree on it at the next iteration, the step is abandoned with the State untouched,
+    the checkpoint holds the step before, no row of the abandoned step is written, and a
+    resume from it ends as the unbroken run: to 1e-12 with Newton ("direct", a Jacobian at
+    every iterate); the chord iteration keeps an LU from earlier steps, which a resume from
+    an unscheduled checkpoint refactors, so there the two runs agree to the Newton
+    tolerance only, and that comparison is left to the scheduled-checkpoint tests. Before,
+    a signal waited for the step to end (3D steps of minutes: longer than a batch system's
+    grace time)."""
+    from femvesicle import coupled
+    from femvesicle.run import Interrupted, resume, run
+
+    cfg = config.load(overrides=CASES["implicit_auto"] + [f"solver.coupled='{mode}'"])
+    ref = run(cfg, out=shared_tmp / "ref", quiet=True) if mode == "direct" else None
+    real, seen = coupled.check_interrupt, {"second": 0, "step": None}
+
+    def signalling(where):
+        if where.endswith("iteration 2"):
+            seen["second"] += 1
+            if seen["second"] == 4 and MPI.COMM_WORLD.rank == 0:
+                os.kill(os.getpid(), signal.SIGUSR1)
+        real(where)
+
+    monkeypatch.setattr(coupled, "check_interrupt", signalling)
+    with pytest.raises(Interrupted) as info:
+        run(cfg, out=shared_tmp / "stopped", quiet=True)
+    monkeypatch.undo()
+    i = info.value
+    assert i.signal_name == "SIGUSR1" and seen["second"] == 4
+    log = (shared_tmp / "stopped" / "run.log").read_text()
+    assert re.search(rf"stop signal during coupled \w+ iteration 2: step {i.step + 1} .* abandoned", log), log
+    r = ck.load_latest(shared_tmp / "stopped" / "checkpoints", MPI.COMM_WORLD)
+    assert r.state.step == i.step and r.meta["reason"] == "SIGUSR1" and r.state.t == pytest.approx(i.t, abs=1e-15)
+    assert read_csv(shared_tmp / "stopped" / "diagnostics.csv")["t"][-1] <= i.t + 1e-12
+    if ref is not None:
+        res = resume(shared_tmp / "stopped", quiet=True)
+        assert res.resumed_from == i.checkpoint
+        same_diagnostics(shared_tmp / "stopped", ref.out, 1e-8 if MPI.COMM_WORLD.size > 1 else 1e-12, "abandoned")
+
+
 # ---------------------------------------------------------------- corrupt checkpoints, full disk
 @pytest.mark.mpi
 def test_truncated_newest_checkpoint_falls_back(shared_tmp):
