@@ -152,6 +152,27 @@ def test_quiescent_energy_never_increases(Ca, dt, vdeg):
     step.destroy()
 
 
+def test_quiescent_energy_with_saturated_heterogeneous_laws():
+    """The energy law where the saturation of κ(c) acts: κ_B = 0.65, Ca = 0.1, walls at rest,
+    Δt = 0.05, physics.c_saturation = 0.1. The bending drive puts c above 1 at the tips, on
+    the saturated branch, whose convex part enters through κ'(cⁿ) as the paper's Step 2 takes
+    it; F is still non-increasing at every step here (docs/choices.md)."""
+    cfg, st, step = coupled(["physics.flow='quiescent'", "physics.Ca=0.1", "physics.kappa_B=0.65",
+                             "physics.c_saturation=0.1", "mesh.velocity_degree=1"])
+    set_omega(st, cfg, method="projection")
+    energy = EnergyMonitor(st, cfg)
+    F, c_max = [energy()], []
+    for _ in range(8):
+        step.advance(0.05)
+        st.step, st.t = st.step + 1, st.t + 0.05
+        F.append(energy())
+        c_max.append(COMM.allreduce(float(st.c.x.array[np.abs(st.phi.x.array) < 0.9].max(initial=-np.inf)),
+                                    op=MPI.MAX))
+    step.destroy()
+    assert np.diff(F).max() <= 1e-12 * abs(F[0]), np.diff(F)
+    assert max(c_max) > 1.05, c_max  # the saturated branch is reached
+
+
 def test_area_held_in_shear_and_penalty_shrinks_it():
     """In shear the multiplier holds S to first order (|S/S₀ − 1| ~ 1e-6); the penalty alone
     lets surface tension shrink it toward −Cs/M_s = −1.35 %."""
