@@ -411,8 +411,7 @@ def test_failure_mid_step_checkpoint_is_the_last_good_state(shared_tmp, monkeypa
     same_diagnostics(shared_tmp / "fail", ref.out, 1e-8 if MPI.COMM_WORLD.size > 1 else 1e-12, how)
 
 
-@pytest.mark.mpi
-@pytest.mark.parametrize("mode", ["direct", "anderson"])
+@pytest.mark.parametrize("mode", [pytest.param("direct", marks=pytest.mark.mpi), "anderson"])
 def test_signal_during_a_coupled_step_abandons_it(shared_tmp, monkeypatch, mode):
     """SIGUSR1 to rank 0 in the middle of a coupled step (its second nonlinear iteration): the
     ranks agree on it at the next iteration, the step is abandoned with the State untouched,
