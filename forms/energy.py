@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import ufl
 
 #: η = 3/(2√2) normalizes ∫ζ across one equilibrium interface tanh(r/(√2ε)) to 1.
@@ -30,6 +31,7 @@ def f(s):
     return (1 - s**2) ** 2 / 4
 
 
+#: tanh's argument in ``saturate`` is capped here (tanh(20) = 1 − 8·10⁻¹⁸): see its comment.
 SATURATION_CAP = 20.0
 
 
@@ -37,22 +39,22 @@ def saturate(c, delta):
     """c on [−1, 1]; outside, ±(1 + δ tanh((|c| − 1)/δ)), which stays within 1 + δ (twice
     continuously differentiable at ±1); δ = 0: c itself.
 
-    κ(c) and σ(c) read c through it (``kappa_of``, ``sigma_of``; physics.c_saturation = δ). The paper's laws are defined
-    for the composition range [−1, 1]; extrapolated linearly they reach κ = 0 at
-    c = (1 + κ_B)/(1 − κ_B) (1.67 for κ_B = 0.25), beyond which the bending energy is unbounded
-    below, and at the paper's low Ca the bending drive does push c past 1 at the tips
-    (docs/implicit.md, "Bending heterogeneity at low Ca")."""
+    κ(c) and σ(c) read c through it (``kappa_of``, ``sigma_of``; physics.c_saturation = δ).
+    The paper's laws are defined for the composition range [−1, 1]; extrapolated linearly
+    they reach κ = 0 at c = (1 + κ_B)/(1 − κ_B) (1.67 for κ_B = 0.25), beyond which the
+    bending energy is unbounded below, and at the paper's low Ca the bending drive does push c
+    past 1 at the tips and in the outer profile (docs/implicit.md, "Bending heterogeneity at
+    low Ca")."""
     if not delta:
         return c
     if isinstance(c, ufl.core.expr.Expr):
-        # tanh's argument capped at 20 (tanh = 1 − 8·10⁻¹⁸ there): UFL differentiates tanh as
+        # tanh's argument capped at SATURATION_CAP: UFL differentiates tanh as
         # 2cosh(y)/(cosh(2y) + 1), inf/inf = NaN once cosh overflows (c ≳ 1 + 355δ, which a
         # diverging Newton iterate reaches in the tails)
         up = ufl.min_value((c - 1) / delta, SATURATION_CAP)
         down = ufl.max_value((c + 1) / delta, -SATURATION_CAP)
         return ufl.conditional(ufl.gt(c, 1), 1 + delta * ufl.tanh(up),
                                ufl.conditional(ufl.lt(c, -1), -1 + delta * ufl.tanh(down), c))
-    import numpy as np
     c = np.asarray(c)
     r = np.real(c)
     return np.where(r > 1, 1 + delta * np.tanh((c - 1) / delta),
