@@ -347,8 +347,8 @@ class _Run:
         checkpoint is then of the step before."""
         self._signals(signals, writer)
         if signals is not None:  # a signal during a step abandons it (solvers.check_interrupt)
-            comm = self.state.comm
-            _solvers.set_interrupt(lambda: signals.agreed(comm) != 0)
+            # the State's communicator at each call: a re-mesh replaces the mesh (and frees its comm)
+            _solvers.set_interrupt(lambda: signals.agreed(self.state.comm) != 0)
         try:
             self._steps(writer, bar, signals)
         finally:

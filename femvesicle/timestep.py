@@ -165,24 +165,22 @@ class StepControl:
         w, r = dt / (dt + dt_old), dt / dt_old
         phi, c, u = self._owned()
         err = self.last_phi_error = self._norm(w * (phi - phi_n - r * (phi_n - phi_nm))) / self.tol
+        self._last_parts = {"phi": err}
         if c_nm is not None and c_n is not None:
             self.last_c_error = self._norm((1.0 - phi**2) ** 2 * w * (c - c_n - r * (c_n - c_nm))) / self.tol
             err = max(err, self.last_c_error)
+            self._last_parts["c"] = self.last_c_error
         U = max(self.U, self._norm(u))
         if u_nm is not None and U > 0:
             self.last_u_error = self._norm(w * (u - u_n - r * (u_n - u_nm))) / U / self.tol
             if self.test_u:
                 err = max(err, self.last_u_error)
+                self._last_parts["u"] = self.last_u_error
         return err
 
     def _parts(self) -> str:
-        """Which field set the last estimate: its parts, each / tol (u when it is tested)."""
-        parts = [f"phi {self.last_phi_error:.3g}"]
-        if not math.isnan(self.last_c_error):
-            parts.append(f"c {self.last_c_error:.3g}")
-        if self.test_u and not math.isnan(self.last_u_error):
-            parts.append(f"u {self.last_u_error:.3g}")
-        return ", ".join(parts)
+        """Which field set the last estimate: the parts it was made of, each / tol."""
+        return ", ".join(f"{k} {v:.3g}" for k, v in getattr(self, "_last_parts", {}).items())
 
     def _reseed(self, dt: float) -> None:
         """The history after the untested step that follows a reset: the state it reached
