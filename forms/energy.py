@@ -57,8 +57,9 @@ def saturate(c, delta):
                                ufl.conditional(ufl.lt(c, -1), -1 + delta * ufl.tanh(down), c))
     c = np.asarray(c)
     r = np.real(c)
-    return np.where(r > 1, 1 + delta * np.tanh((c - 1) / delta),
-                    np.where(r < -1, -1 + delta * np.tanh((c + 1) / delta), c))
+    out = np.where(r > 1, 1 + delta * np.tanh((c - 1) / delta),
+                   np.where(r < -1, -1 + delta * np.tanh((c + 1) / delta), c))
+    return out if out.ndim else out[()]  # a number for a number
 
 
 def kappa(c, kappa_B):
