@@ -200,17 +200,64 @@ def test_membrane_mg_step_matches_direct(boundary, Ca):
 def test_membrane_mg_p2_on_a_coarse_mesh():
     """With P2 fields MembraneMG starts with a P2 → P1 level (the interpolation), then the P1
     hierarchy; on a coarse mesh (h = ε = 0.1, Ca = 36) it gives MUMPS's φ to 1e-8. It is not
-    robust on fine P2 meshes (docs/implicit.md): hence not the P2 default."""
+    robust on fine P2 meshes (docs/implicit.md): hence not the P2 default.
+
+    The iteration count is bounded tightly on one process only (measured 3, every build). On
+    two it depends on SCOTCH's partition, which differs from build to build: 10–47 over 32
+    builds of this mesh (the ILU(1) smoother alone, without the hierarchy: 40–42), so there
+    the bound only asks for convergence well inside max_it; the two-rank hierarchy itself is
+    checked exactly by test_membrane_mg_p2_level_is_exact_for_p1."""
     over = ["mesh.h_membrane=0.1", "mesh.h_bulk=0.25", "interface.eps_phi=0.1", "interface.eps_c=0.1",
             "physics.flow='shear'", "time.dt=0.01", "mesh.degree=2"]
     assert config.load(overrides=over).solver.membrane == "direct"
+    bound = 5 if MPI.COMM_WORLD.size == 1 else 100
 
     def check(step, rec):
         assert step.mg.degree == 2 and step.mg.levels >= 2
-        assert rec.iterations <= 40, rec.iterations  # measured 3 on one process, 26 on two
+        assert rec.iterations <= bound, rec.iterations
 
     diff, scale = mg_against_direct(over, check)
     assert diff <= 1e-8 * scale, diff / scale
+
+
+@pytest.mark.mpi
+def test_membrane_mg_p2_level_is_exact_for_p1():
+    """The finest prolongation of the P2 hierarchy (P1 coarse dofs, the fields interlaced node
+    by node → the P2 system's layout) reproduces a P1 function exactly in every field, on
+    any partition: P (f ⊗ (1, 2, 3)) = (f, 2f, 3f) on P2 for f = 1 + x + 2y."""
+    over = ["mesh.h_membrane=0.1", "mesh.h_bulk=0.25", "interface.eps_phi=0.1", "interface.eps_c=0.1",
+            "physics.flow='shear'", "time.dt=0.01", "mesh.degree=2", "solver.membrane='mg'"]
+    from dolfinx import fem as dfem
+
+    cfg = config.load(overrides=over)
+    mesh, _, ft = mesh_from_config(MPI.COMM_WORLD, cfg)
+    step = MembraneStep(initial_state(mesh, ft, cfg), cfg)
+    try:
+        W, nf = step.W, step.W.num_sub_spaces
+        V1 = dfem.FunctionSpace(mesh, ("P", 1))
+        f1 = dfem.Function(V1)
+        f1.interpolate(lambda x: 1 + x[0] + 2 * x[1])
+        n1 = V1.dofmap.index_map.size_local
+        top = step.mg.P[-1]
+        assert top.getSizes()[1][0] == nf * n1
+        v, y = top.createVecRight(), top.createVecLeft()
+        coarse = np.zeros(nf * n1)
+        for k in range(nf):
+            coarse[k::nf] = (k + 1) * f1.x.array[:n1]
+        v.setArray(coarse)
+        top.mult(v, y)
+        w = dfem.Function(W)
+        for k in range(nf):
+            wk = dfem.Function(W.sub(k).collapse()[0])
+            wk.interpolate(lambda x, k=k: (k + 1) * (1 + x[0] + 2 * x[1]))
+            w.sub(k).interpolate(wk)
+        n = W.dofmap.index_map.size_local
+        err = MPI.COMM_WORLD.allreduce(np.abs(y.getArray() - w.x.array[:n]).max(), op=MPI.MAX)
+        assert err <= 1e-12, err
+        v.destroy()
+        y.destroy()
+    finally:
+        step.destroy()
 
 
 def test_membrane_mg_refuses_mixed_elements():
