@@ -600,13 +600,16 @@ ISSUE_3D = ["mesh.dim=3", "vesicle.shape='sphere'", "mesh.h_membrane=0.025"]
 @needs_exe
 def test_oversized_mesh_refused_quickly_writing_nothing(tmp_path):
     """The issue's case (the 2D h_membrane 0.025 on a 3D sphere: 5.9M cells, 582 s and 7 GB to
-    build) is refused in under 2 s, naming the keys and the estimate, and nothing is written."""
+    build) is refused before the mesh is built, naming the keys and the estimate, and nothing
+    is written. The whole CLI call takes 1–2 s (mostly imports; measured 1.4 s with two runs on
+    the machine, printed below); the bound is far above that and far below the build, so a loaded
+    machine does not fail it (test_size_guard_in_process_and_force shows gmsh is not run)."""
     out = tmp_path / "big"
     t0 = time.perf_counter()
     r = femvesicle(["run", *sets(ISSUE_3D), "--out", str(out)])
     elapsed = time.perf_counter() - t0
     assert r.returncode == 2, r.stderr
-    assert elapsed < 2.0, elapsed
+    assert elapsed < 60.0, elapsed
     for k in ("mesh.dim = 3", "mesh.h_membrane = 0.025", "mesh.h_bulk", "mesh.band_width", "mesh.refine",
               "cells", "GB", "--force"):
         assert k in r.stderr, r.stderr
@@ -619,11 +622,17 @@ def test_size_guard_in_process_and_force(tmp_path, monkeypatch):
     from femvesicle.meshes.box import MEMORY_ENV, MeshTooLarge
     from femvesicle.run import run
 
+    import femvesicle.meshes.box as box
+
+    def no_gmsh(*args, **kwargs):
+        raise AssertionError("gmsh was run before the size guard")
+
     cfg = config.load(overrides=ISSUE_3D)
-    t0 = time.perf_counter()
-    with pytest.raises(MeshTooLarge, match="mesh too large for this machine"):
-        run(cfg, out=tmp_path / "big", quiet=True, comm=MPI.COMM_SELF)
-    assert time.perf_counter() - t0 < 0.5 and not (tmp_path / "big").exists()
+    with monkeypatch.context() as m:
+        m.setattr(box, "_gmsh_model", no_gmsh)
+        with pytest.raises(MeshTooLarge, match="mesh too large for this machine"):
+            run(cfg, out=tmp_path / "big", quiet=True, comm=MPI.COMM_SELF)
+    assert not (tmp_path / "big").exists()
     small = config.load(overrides=COARSE + ["time.t_end=0"])
     monkeypatch.setenv(MEMORY_ENV, "50M")  # a machine smaller than the run
     with pytest.raises(MeshTooLarge, match=r"more than the 0.0524 GB available \(\$FEMVESICLE_MEMORY_AVAILABLE\)"):
