@@ -415,11 +415,13 @@ class MembraneMG:
 
     def configure(self, ksp: PETSc.KSP) -> None:
         """Make ``ksp``'s PC the multigrid on these interpolations (levels from the KSP's options)."""
+        from femvesicle.solvers import set_default
+
         pc = ksp.getPC()
         if self.degree > 1:  # ILU(0) of a P2 matrix (positive off-diagonals) is unstable: ILU(1)
-            key = f"{ksp.getOptionsPrefix() or ''}mg_levels_{self.levels - 1}_sub_pc_factor_levels"
-            if not PETSc.Options().hasName(key):
-                PETSc.Options().setValue(key, 1)
+            # as a default of the KSP's (solvers.make_ksp): a later P1 system of this prefix,
+            # whose finest level may have this number, must not inherit it
+            set_default(ksp.getOptionsPrefix() or "", f"mg_levels_{self.levels - 1}_sub_pc_factor_levels", 1)
         pc.setType(PETSc.PC.Type.MG)
         pc.setMGLevels(self.levels)
         for level, P in enumerate(self.P, start=1):

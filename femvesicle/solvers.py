@@ -104,15 +104,22 @@ def make_ksp(comm, prefix: str, defaults: dict, A: PETSc.Mat | None = None,
             opts.delValue(pk[0] + pk[1])
             del _DEFAULTED[pk]
     for key, value in defaults.items():
-        if (prefix, key) in _DEFAULTED or not opts.hasName(prefix + key):
-            opts.setValue(prefix + key, value)
-            _DEFAULTED[(prefix, key)] = opts.getString(prefix + key)
+        set_default(prefix, key, value)
     ksp = PETSc.KSP().create(comm)
     ksp.setOptionsPrefix(prefix)
     if A is not None:
         ksp.setOperators(A, P)
     ksp.setFromOptions()
     return ksp
+
+
+def set_default(prefix: str, key: str, value) -> None:
+    """Set ``-<prefix><key>`` as a default of ours (make_ksp): unless the user set it; a later
+    make_ksp with the same prefix drops it when its own defaults do not have it."""
+    opts = PETSc.Options()
+    if (prefix, key) in _DEFAULTED or not opts.hasName(prefix + key):
+        opts.setValue(prefix + key, value)
+        _DEFAULTED[(prefix, key)] = opts.getString(prefix + key)
 
 
 def solve(ksp: PETSc.KSP, b: PETSc.Vec, x: PETSc.Vec, what: str) -> int:

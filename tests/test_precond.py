@@ -260,6 +260,38 @@ def test_membrane_mg_p2_level_is_exact_for_p1():
         step.destroy()
 
 
+def test_p2_smoother_default_is_not_inherited_by_a_later_p1_system():
+    """The P2 hierarchy's ILU(1) on its finest level is an option of that level's number; a
+    P1 system of the same prefix made later in the process (its finest level may have that
+    number) does not inherit it, while a user's value of the same key is kept."""
+    base = ["mesh.h_membrane=0.1", "mesh.h_bulk=0.25", "interface.eps_phi=0.1", "interface.eps_c=0.1",
+            "physics.flow='shear'", "time.dt=0.01", "solver.membrane='mg'"]
+    opts = PETSc.Options()
+
+    def build(degree):
+        cfg = config.load(overrides=base + [f"mesh.degree={degree}"])
+        mesh, _, ft = mesh_from_config(MPI.COMM_WORLD, cfg)
+        return MembraneStep(initial_state(mesh, ft, cfg), cfg)
+
+    step = build(2)
+    key = f"membrane_mg_levels_{step.mg.levels - 1}_sub_pc_factor_levels"
+    assert opts.getInt(key) == 1
+    step.destroy()
+    step = build(1)
+    try:
+        assert not opts.hasName(key)
+        opts.setValue(key, 2)  # the user's
+        step.destroy()
+        step = build(2)
+        assert opts.getInt(key) == 2
+        step.destroy()
+        step = build(1)
+        assert opts.getInt(key) == 2
+    finally:
+        step.destroy()
+        opts.delValue(key)
+
+
 def test_membrane_mg_refuses_mixed_elements():
     """MembraneMG needs one element for every field: a P2 × P1 space is refused by name."""
     from dolfinx import fem as dfem, mesh as dmesh
