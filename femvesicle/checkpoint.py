@@ -49,9 +49,11 @@ Rank independence
     in their input order, a mesh restored on one rank is the original mesh with the same
     node, cell and dof numbering, and a run continued from it repeats the unbroken run's
     arithmetic (bitwise equal diagnostics, tests/test_resume.py).  On several ranks the
-    graph partitioner (SCOTCH in Debian's dolfinx 0.5.2) does not partition the same mesh
-    the same way twice, not even two builds in one process, so a continued run agrees with
-    an unbroken one to solver round-off, as runs on different rank counts do.  A
+    graph partitioner (SCOTCH in Debian's dolfinx 0.5.2; one thread, femvesicle/__init__.py,
+    so that it repeats a partition of the same input) is given the rows in even slabs, not
+    all on one rank as from gmsh, so the restored mesh is partitioned otherwise and a
+    continued run agrees with an unbroken one to solver round-off, as runs on different
+    rank counts do.  A
     Lagrange dof of degree <= 2 sits on a vertex or an edge midpoint: its key is the pair of
     its entity's vertex keys (a, b), a <= b (a = b for a vertex), encoded a·n_nodes + b.
     The keys are computed from dolfinx's own dof layout (``dof_layout.entity_dofs``) and

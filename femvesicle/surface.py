@@ -124,7 +124,7 @@ def extract_membrane(phi: fem.Function, c: fem.Function) -> Membrane | None:
     # ghosts from their owners: an interpolated field's ghost copy can differ from the owner's
     # value in the last bits, and at a vertex where φ ≈ 0 that flips the side it is on for one
     # rank only, which tore Γ_h along the partition boundary (an extra boundary loop, measured
-    # as χ = −1 with 3 loops against 0 with 2 on one rank; the partition varies run to run)
+    # as χ = −1 with 3 loops against 0 with 2 on one rank, on a partition SCOTCH did not repeat)
     for f in (phi1, c1):
         f.x.scatter_forward()
     mesh = phi1.function_space.mesh

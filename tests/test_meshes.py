@@ -152,6 +152,27 @@ def test_parallel_matches_serial():
     assert math.isclose(measure(msh, ufl.dx(domain=msh)), 16.0, rel_tol=1e-12)
 
 
+@pytest.mark.mpi
+def test_partition_repeats():
+    """The same mesh built twice is partitioned the same way (femvesicle sets
+    SCOTCH_PTHREAD_NUMBER = 1: with SCOTCH's threads 4 of 6 builds on 2 ranks differed),
+    so the dof numbering, and with it a run on K ranks, repeats itself."""
+    import os
+
+    assert os.environ.get("SCOTCH_PTHREAD_NUMBER") == "1"
+    args = (2, (2.0, 2.0), 0.1, 0.25, 0.2, circle_expr(2))
+    keys = []
+    for _ in range(3):
+        msh = box.build_box_mesh(COMM, *args)[0]
+        keys.append((msh.topology.index_map(2).size_local,
+                     np.asarray(msh.topology.original_cell_index).copy(),
+                     msh.geometry.x[: msh.geometry.index_map().size_local].copy()))
+    for n, cells, x in keys[1:]:
+        assert n == keys[0][0]
+        assert np.array_equal(cells, keys[0][1])
+        assert np.array_equal(x, keys[0][2])
+
+
 # ---------------------------------------------------------------- errors
 GOOD = dict(dim=2, half_lengths=(1.0, 1.0), h_membrane=0.1, h_bulk=0.2, band_width=0.1,
             distance_expr="Abs(Sqrt(x^2+y^2)-0.5)", refine="band")

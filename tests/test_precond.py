@@ -202,10 +202,11 @@ def test_membrane_mg_p2_on_a_coarse_mesh():
     hierarchy; on a coarse mesh (h = ε = 0.1, Ca = 36) it gives MUMPS's φ to 1e-8. It is not
     robust on fine P2 meshes (docs/implicit.md): hence not the P2 default.
 
-    The iteration count is bounded tightly on one process only (measured 3, every build). On
-    two it depends on SCOTCH's partition, which differs from build to build: 10–47 over 32
-    builds of this mesh (the ILU(1) smoother alone, without the hierarchy: 40–42), so there
-    the bound only asks for convergence well inside max_it; the two-rank hierarchy itself is
+    The iteration count is bounded tightly on one process only (measured 3). On two it depends
+    on the partition: 10–47 over 32 partitions of this mesh that SCOTCH made with its threads
+    (the ILU(1) smoother alone, without the hierarchy: 40–42), 8 with the one it makes with one
+    thread (femvesicle/__init__.py). Another SCOTCH may give another partition, so there the
+    bound only asks for convergence well inside max_it; the two-rank hierarchy itself is
     checked exactly by test_membrane_mg_p2_level_is_exact_for_p1."""
     over = ["mesh.h_membrane=0.1", "mesh.h_bulk=0.25", "interface.eps_phi=0.1", "interface.eps_c=0.1",
             "physics.flow='shear'", "time.dt=0.01", "mesh.degree=2"]
