@@ -310,6 +310,22 @@ def _expand(Pl: PETSc.Mat, nodes, kinds, nf: int, rsizes, csizes, comm, drop=Non
     return PETSc.Mat().createAIJ((rsizes, csizes), csr=(indptr, cols, vp[idx]), comm=comm)
 
 
+def scalar_hierarchy(comm, prefix: str, scalar: PETSc.Mat) -> list:
+    """The prolongations of smoothed aggregation (GAMG, options ``<prefix>``, defaults
+    HIERARCHY) of a scalar operator, coarsest first (level 1 → 0, 2 → 1, ...); the caller
+    destroys them."""
+    set_defaults(prefix, HIERARCHY)
+    pc = PETSc.PC().create(comm)
+    pc.setOptionsPrefix(prefix)
+    pc.setType(PETSc.PC.Type.GAMG)
+    pc.setOperators(scalar)
+    pc.setFromOptions()
+    pc.setUp()
+    coarse = [pc.getMGInterpolation(level) for level in range(1, pc.getMGLevels())]
+    pc.destroy()
+    return coarse
+
+
 class MembraneMG:
     """The interpolations of a monolithic multigrid for a system whose fields share one
     element (φ, ω, g of Step 1; module docstring), or for a group of such fields of a larger
@@ -364,14 +380,7 @@ class MembraneMG:
 
             top = cpp_petsc.interpolation_matrix(V1._cpp_object, collapsed[0][0]._cpp_object)
             top.assemble()
-        set_defaults(prefix, HIERARCHY)
-        pc = PETSc.PC().create(comm)
-        pc.setOptionsPrefix(prefix)
-        pc.setType(PETSc.PC.Type.GAMG)
-        pc.setOperators(scalar)
-        pc.setFromOptions()
-        pc.setUp()
-        coarse = [pc.getMGInterpolation(level) for level in range(1, pc.getMGLevels())]
+        coarse = scalar_hierarchy(comm, prefix, scalar)
         if top is not None:
             coarse.append(top)
         self.levels = len(coarse) + 1
@@ -408,10 +417,9 @@ class MembraneMG:
                 kinds = np.tile(np.arange(nf, dtype=np.int64), m_loc)
                 rsizes = (nf * m_loc, nf * Pl.getSizes()[0][1])
             self.P.append(_expand(Pl, nodes, kinds, nf, rsizes, (nf * c_loc, nf * C), comm, drop))
-        pc.destroy()
+        for Pl in coarse:  # the expanded copies are kept (top among them, when there is one)
+            Pl.destroy()
         scalar.destroy()
-        if top is not None:
-            top.destroy()
 
     def configure(self, ksp: PETSc.KSP) -> None:
         """Make ``ksp``'s PC the multigrid on these interpolations (levels from the KSP's options)."""
@@ -552,16 +560,9 @@ class CoupledMG:
         big = space.matrix(fem.form((ufl.inner(ufl.grad(u_n), ufl.grad(v_n)) + u_n * v_n) * ufl.dx))
         scalar = big.createSubMatrix(first, first)
         big.destroy()
-        set_defaults(prefix, HIERARCHY)
-        pc = PETSc.PC().create(comm)
-        pc.setOptionsPrefix(prefix)
-        pc.setType(PETSc.PC.Type.GAMG)
-        pc.setOperators(scalar)
-        pc.setFromOptions()
-        pc.setUp()
+        coarse = scalar_hierarchy(comm, prefix, scalar)
         self.P = []
-        for level in range(1, pc.getMGLevels()):
-            Pl = pc.getMGInterpolation(level)
+        for Pl in coarse:
             (m_loc, M), (c_loc, C) = Pl.getSizes()
             nodes = np.repeat(np.arange(m_loc, dtype=np.int64), nf)
             kinds = np.tile(np.arange(nf, dtype=np.int64), m_loc)
@@ -578,7 +579,8 @@ class CoupledMG:
         # such a level its transpose
         self._R = [_transposed(P) if P.getSize()[0] == P.getSize()[1] else None for P in self.P]
         self.fields = nf
-        pc.destroy()
+        for Pl in coarse:
+            Pl.destroy()
         scalar.destroy()
 
     def configure(self, ksp: PETSc.KSP) -> None:
