@@ -117,9 +117,12 @@ def set_default(prefix: str, key: str, value) -> None:
     """Set ``-<prefix><key>`` as a default of ours (make_ksp): unless the user set it; a later
     make_ksp with the same prefix drops it when its own defaults do not have it."""
     opts = PETSc.Options()
-    if (prefix, key) in _DEFAULTED or not opts.hasName(prefix + key):
+    pk = (prefix, key)
+    if pk in _DEFAULTED and opts.getString(prefix + key, None) != _DEFAULTED[pk]:
+        del _DEFAULTED[pk]  # the user set it since: theirs now
+    if pk in _DEFAULTED or not opts.hasName(prefix + key):
         opts.setValue(prefix + key, value)
-        _DEFAULTED[(prefix, key)] = opts.getString(prefix + key)
+        _DEFAULTED[pk] = opts.getString(prefix + key)
 
 
 def solve(ksp: PETSc.KSP, b: PETSc.Vec, x: PETSc.Vec, what: str) -> int:

@@ -155,8 +155,8 @@ def test_parallel_matches_serial():
 @pytest.mark.mpi
 def test_partition_repeats():
     """The same mesh built twice is partitioned the same way (femvesicle sets
-    SCOTCH_PTHREAD_NUMBER = 1: with SCOTCH's threads 4 of 6 builds on 2 ranks differed),
-    so the dof numbering, and with it a run on K ranks, repeats itself."""
+    SCOTCH_PTHREAD_NUMBER = 1: with SCOTCH's threads 6 builds on 2 ranks gave 4 partitions),
+    so the dof numbering on K ranks repeats itself."""
     import os
 
     assert os.environ.get("SCOTCH_PTHREAD_NUMBER") == "1"

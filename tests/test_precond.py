@@ -206,8 +206,9 @@ def test_membrane_mg_p2_on_a_coarse_mesh():
     on the partition: 10–47 over 32 partitions of this mesh that SCOTCH made with its threads
     (the ILU(1) smoother alone, without the hierarchy: 40–42), 8 with the one it makes with one
     thread (femvesicle/__init__.py). Another SCOTCH may give another partition, so there the
-    bound only asks for convergence well inside max_it; the two-rank hierarchy itself is
-    checked exactly by test_membrane_mg_p2_level_is_exact_for_p1."""
+    bound only asks for convergence well inside max_it (it does not tell the hierarchy from
+    the smoother alone there); the finest level of the two-rank hierarchy, the P2 → P1
+    prolongation, is checked exactly by test_membrane_mg_p2_level_is_exact_for_p1."""
     over = ["mesh.h_membrane=0.1", "mesh.h_bulk=0.25", "interface.eps_phi=0.1", "interface.eps_c=0.1",
             "physics.flow='shear'", "time.dt=0.01", "mesh.degree=2"]
     assert config.load(overrides=over).solver.membrane == "direct"
@@ -225,7 +226,8 @@ def test_membrane_mg_p2_on_a_coarse_mesh():
 def test_membrane_mg_p2_level_is_exact_for_p1():
     """The finest prolongation of the P2 hierarchy (P1 coarse dofs, the fields interlaced node
     by node → the P2 system's layout) reproduces a P1 function exactly in every field, on
-    any partition: P (f ⊗ (1, 2, 3)) = (f, 2f, 3f) on P2 for f = 1 + x + 2y."""
+    any partition: P (f ⊗ (1, 2, 3)) = (f, 2f, 3f) on P2 for f = 1 + x + 2y. In the walls'
+    box (box_shear): without periodic constraints the system's layout is W's."""
     over = ["mesh.h_membrane=0.1", "mesh.h_bulk=0.25", "interface.eps_phi=0.1", "interface.eps_c=0.1",
             "physics.flow='shear'", "time.dt=0.01", "mesh.degree=2", "solver.membrane='mg'"]
     from dolfinx import fem as dfem
