@@ -35,10 +35,12 @@ def test_factor_coefficients_bound_the_symbol(p, q):
     assert ratio.max() <= 4.0 + 1e-9
 
 
+#: the coarse 2D box of these tests: ε = h = 0.1 at the membrane
+COARSE = ["mesh.h_membrane=0.1", "mesh.h_bulk=0.25", "interface.eps_phi=0.1", "interface.eps_c=0.1"]
+
+
 def membrane_system(boundary: str):
-    cfg = config.load(overrides=["mesh.h_membrane=0.1", "mesh.h_bulk=0.25", "interface.eps_phi=0.1",
-                                 "interface.eps_c=0.1", "physics.flow='shear'",
-                                 f"physics.boundary='{boundary}'", "time.dt=0.01"])
+    cfg = config.load(overrides=COARSE + ["physics.flow='shear'", f"physics.boundary='{boundary}'", "time.dt=0.01"])
     mesh, _, ft = mesh_from_config(MPI.COMM_WORLD, cfg)
     st = initial_state(mesh, ft, cfg)
     step = MembraneStep(st, cfg)
@@ -103,7 +105,7 @@ def test_membrane_step_block_solver_matches_direct():
     from helpers import check_relaxation
 
     phis = {}
-    base = ["mesh.h_membrane=0.1", "mesh.h_bulk=0.25", "interface.eps_phi=0.1", "interface.eps_c=0.1", "time.dt=0.01"]
+    base = COARSE + ["time.dt=0.01"]
     mesh, _, ft = mesh_from_config(MPI.COMM_WORLD, config.load(overrides=base))
     for mode in ("direct", "block"):
         cfg = config.load(overrides=base + [f"solver.membrane='{mode}'"])
@@ -185,8 +187,7 @@ def test_membrane_mg_step_matches_direct(boundary, Ca):
     with and without the periodic constraints, at Ca = 36 and at Ca = 0.01, where MembranePC
     fails on fine meshes; few iterations (measured: 3 at Ca = 36 and 23–26 at 0.01 on one
     process, 8–9 and 26–28 on two, where the ILU is per process)."""
-    over = ["mesh.h_membrane=0.1", "mesh.h_bulk=0.25", "interface.eps_phi=0.1", "interface.eps_c=0.1",
-            "physics.flow='shear'", f"physics.boundary='{boundary}'", "time.dt=0.01", f"physics.Ca={Ca}"]
+    over = COARSE + ["physics.flow='shear'", f"physics.boundary='{boundary}'", "time.dt=0.01", f"physics.Ca={Ca}"]
 
     def check(step, rec):
         assert step.mg.levels >= 2
@@ -209,8 +210,7 @@ def test_membrane_mg_p2_on_a_coarse_mesh():
     bound only asks for convergence well inside max_it (it does not tell the hierarchy from
     the smoother alone there); the finest level of the two-rank hierarchy, the P2 → P1
     prolongation, is checked exactly by test_membrane_mg_p2_level_is_exact_for_p1."""
-    over = ["mesh.h_membrane=0.1", "mesh.h_bulk=0.25", "interface.eps_phi=0.1", "interface.eps_c=0.1",
-            "physics.flow='shear'", "time.dt=0.01", "mesh.degree=2"]
+    over = COARSE + ["physics.flow='shear'", "time.dt=0.01", "mesh.degree=2"]
     assert config.load(overrides=over).solver.membrane == "direct"
     bound = 5 if MPI.COMM_WORLD.size == 1 else 100
 
@@ -228,8 +228,7 @@ def test_membrane_mg_p2_level_is_exact_for_p1():
     by node → the P2 system's layout) reproduces a P1 function exactly in every field, on
     any partition: P (f ⊗ (1, 2, 3)) = (f, 2f, 3f) on P2 for f = 1 + x + 2y. In the walls'
     box (box_shear): without periodic constraints the system's layout is W's."""
-    over = ["mesh.h_membrane=0.1", "mesh.h_bulk=0.25", "interface.eps_phi=0.1", "interface.eps_c=0.1",
-            "physics.flow='shear'", "time.dt=0.01", "mesh.degree=2", "solver.membrane='mg'"]
+    over = COARSE + ["physics.flow='shear'", "time.dt=0.01", "mesh.degree=2", "solver.membrane='mg'"]
     from dolfinx import fem as dfem
 
     cfg = config.load(overrides=over)
@@ -267,8 +266,7 @@ def test_p2_smoother_default_is_not_inherited_by_a_later_p1_system():
     """The P2 hierarchy's ILU(1) on its finest level is an option of that level's number; a
     P1 system of the same prefix made later in the process (its finest level may have that
     number) does not inherit it, while a user's value of the same key is kept."""
-    base = ["mesh.h_membrane=0.1", "mesh.h_bulk=0.25", "interface.eps_phi=0.1", "interface.eps_c=0.1",
-            "physics.flow='shear'", "time.dt=0.01", "solver.membrane='mg'"]
+    base = COARSE + ["physics.flow='shear'", "time.dt=0.01", "solver.membrane='mg'"]
     opts = PETSc.Options()
 
     def build(degree):
@@ -331,8 +329,7 @@ def coupled_mg_against_direct(over, dt):
     return rec, its, levels, mx(phi_m - phi_d), mx(u_m - u_d), mx(u_d)
 
 
-COUPLED_OVER = ["mesh.h_membrane=0.1", "mesh.h_bulk=0.25", "interface.eps_phi=0.1", "interface.eps_c=0.1",
-                "composition.a_ld=0.7", "solver.coupling='implicit'", "physics.flow='shear'"]
+COUPLED_OVER = COARSE + ["composition.a_ld=0.7", "solver.coupling='implicit'", "physics.flow='shear'"]
 
 
 @pytest.mark.mpi
@@ -355,8 +352,7 @@ def test_multigrid_survives_a_preconditioner_reset():
     frees PCMG's levels and interpolations, and a PCMG solve without them aborts the process.
     The multigrid steps set them up again (LinearSystem.after_reset): Step 1 with
     solver.membrane = "mg" after a reset gives the φ of a step without one."""
-    over = ["mesh.h_membrane=0.1", "mesh.h_bulk=0.25", "interface.eps_phi=0.1", "interface.eps_c=0.1",
-            "physics.flow='shear'", "time.dt=0.01", "solver.membrane='mg'"]
+    over = COARSE + ["physics.flow='shear'", "time.dt=0.01", "solver.membrane='mg'"]
     cfg = config.load(overrides=over)
     mesh, _, ft = mesh_from_config(MPI.COMM_WORLD, cfg)
     phis = []
