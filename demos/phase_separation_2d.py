@@ -99,7 +99,7 @@ def run_one(cfg, mesh_cache: dict, comm=MPI.COMM_WORLD, n_steps=None, dt=None, s
     state = initial_state(mesh, facets, cfg)
     i = cfg.interface
     forms = {
-        "perimeter": fem.form(E.perimeter_density(state.phi, state.c, i.eps_phi, i.eps_c) * ufl.dx),
+        "perimeter": fem.form(E.perimeter_density(state.phi, state.c, i.eps_phi, i.eps_c, cfg.physics) * ufl.dx),
         "E_line": fem.form(E.line_density(state.phi, state.c, cfg.physics, i.eps_phi, i.eps_c) * ufl.dx),
         "area": fem.form(E.zeta(state.phi, i.eps_phi) * ufl.dx),
         "mass": fem.form(E.zeta(state.phi, i.eps_phi) * state.c * ufl.dx),

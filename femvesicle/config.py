@@ -108,6 +108,12 @@ class PhysicsConfig:
     c_saturation: float = key(0.0, "κ(c) and σ(c) read c on [−1, 1] and saturate it outside, within 1 + "
                               "c_saturation (forms/energy.py saturate; docs/choices.md); 0: the paper's linear laws "
                               "extrapolated", ge=0)
+    c_potential: str = key("quartic", "the composition's well f(c) in ζ_c: quartic, the paper's (1 − c²)²/4; log, a "
+                           "logarithmic (Flory–Huggins) well with minima at ±1 and the same line tension, singular at "
+                           "±1/c* (1.044 at c_log_theta = 0.5), which keeps c in range where the bending drive pushes "
+                           "it out (forms/energy.py f_log; docs/choices.md)", choices=("quartic", "log"))
+    c_log_theta: float = key(0.5, "c_potential = log: the temperature ratio θ/θ_c; smaller is a deeper, stiffer well "
+                             "with a bound 1/c* nearer 1 (0.3: 1.0026, 0.5: 1.044, 0.7: 1.21)", gt=0, lt=1)
     M_s: float = key(2000.0, "area penalty (M_s/2)(S − S₀)²/S₀", ge=0)
     xi: float = key(1.0, "inextensibility regularization ξ; not given in the paper: docs/choices.md", gt=0)
     gamma: float = key(1.0, "shear rate γ")
@@ -131,7 +137,9 @@ class InterfaceConfig:
     c_well: str = key("taylor", "the double well's f'(c) in each composition step (split and implicit): taylor "
                       "(the paper's f'(cⁿ) + f''(cⁿ)(c − cⁿ)) or stabilized (f'(cⁿ) + (c − cⁿ): a slope 1 = max f''/2 "
                       "in place of f''(cⁿ), negative in the spinodal range |cⁿ| < 1/√3, so that the c system stays "
-                      "positive definite; docs/composition.md)", choices=("taylor", "stabilized"))
+                      "positive definite; docs/composition.md) or implicit (f'(c) at the new c, solved by the coupled step's "
+                      "Newton iteration: solver.coupling = implicit only; needed by physics.c_potential = log)",
+                      choices=("taylor", "stabilized", "implicit"))
     reinit_every: float = key(0.0, "reset the profile tails of φ (|φ| > 0.9) to the equilibrium profile of its "
                               "φ = 0 set every this much time; ∫φ, ∫ζ_φ c kept (femvesicle/reinit.py, "
                               "docs/implicit.md); 0: never", ge=0)
@@ -442,6 +450,17 @@ def validate(cfg: Config) -> None:
     _check(m.velocity_degree == 2 or cfg.solver.coupling == "implicit",
            f"mesh.velocity_degree = 1 needs solver.coupling = \"implicit\" (got {cfg.solver.coupling!r}): the split "
            "scheme's projection step is written for Taylor–Hood")
+    coupled_newton = (cfg.solver.coupling == "implicit" and cfg.physics.flow != "none"
+                      and not cfg.physics.fix_membrane)
+    _check(i.c_well != "implicit" or coupled_newton,
+           "interface.c_well = \"implicit\" needs the coupled Newton step (solver.coupling = \"implicit\" with "
+           f"physics.flow != \"none\" and not physics.fix_membrane; got coupling = {cfg.solver.coupling!r}, flow = "
+           f"{cfg.physics.flow!r}, fix_membrane = {cfg.physics.fix_membrane}): the split composition step is one "
+           "linear solve")
+    _check(i.c_well == "implicit" or cfg.physics.c_potential == "quartic",
+           f"physics.c_potential = {cfg.physics.c_potential!r} needs interface.c_well = \"implicit\" (got "
+           f"{i.c_well!r}): a slope of f' taken at cⁿ does not see the log well's singularity, and the first "
+           "step of the 2D V3 analogue at Ca = 0.1 diverged with it (docs/choices.md)")
     if c.init in ("random", "caps", "domains"):
         _check(0.0 < c.a_ld < 1.0, f"composition.a_ld = {c.a_ld} must be in (0, 1) for init = {c.init!r}")
     t = cfg.time

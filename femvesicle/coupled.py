@@ -257,6 +257,7 @@ class ImplicitCoupled:
         self._pred = [fem.Function(f.function_space, name=f"predictor_{n}")
                       for f, n in zip(self.system.fields, forms.FIELDS)]
         self.multiplier = cfg.solver.area == "multiplier"
+        self._c_clip = E.log_clip(p.c_log_theta) if p.c_potential == "log" else None
         self.tau_S = 0.0
         phi_w = ufl.split(self.w)[forms.FIELDS.index("phi")]
         self._S_w = fem.form(E.zeta(phi_w, i.eps_phi) * ufl.dx(domain=mesh))
@@ -343,6 +344,19 @@ class ImplicitCoupled:
         rec.seconds = time.perf_counter() - t0
         return rec
 
+    def _clip_c(self) -> None:
+        """With the log well (physics.c_potential = "log"): c of the iterate clipped to
+        ±``energy.log_clip`` (1/c* + 1: 2.04 at θ = 0.5), past the well's singular bound,
+        where f'_log ≈ 3·10³, far above the drives met. It stops an iterate, not a solution:
+        a Newton step taken where f'' = O(1) overshoots the bound (c reached −8.7 and 3.3 in the
+        far tails |φ| > 0.98 in the first step of the 2D V3 analogue at h = 2ε, Ca = 1),
+        and f_log(c) of such an iterate, in b̃ through ζ_c, threw the membrane rows off
+        (docs/choices.md, "The log well"). In the runs measured it acted only where |φ| ≈ 1."""
+        if self._c_clip is None:
+            return
+        m = self.system._maps[forms.FIELDS.index("c")]
+        self.w.x.array[m] = np.clip(self.w.x.array[m], -self._c_clip, self._c_clip)
+
     def _conserve(self, mass: float) -> None:
         """Shift c of the converged iterate by the constant κ that restores ∫ζ(φ)c = ``mass``
         (its value at the step's start) to round-off: κ = (mass − ∫ζ(φ)c)/∫ζ(φ).
@@ -386,6 +400,7 @@ class ImplicitCoupled:
         if prev is not None:
             tp, w = prev
             self.w.x.array[:] = start + (dt / (self.state.t - tp)) * (start - w)
+            self._clip_c()
 
     def shift_phi(self, delta: np.ndarray) -> None:
         """φ of the State was changed between steps by ``delta`` (all local dofs; the tail
@@ -416,6 +431,7 @@ class ImplicitCoupled:
             change = measure(sys.w.x.array)
             self._check_diverged(change, dt)
             self.w.x.array[:] += sys.w.x.array
+            self._clip_c()
             remaining = newton_error(change, previous)
             log.debug("coupled Newton %d: max |dphi|, |(1 - phi^2)^2 dc| %.3e (remaining error ~%.1e), tau_S %.6g",
                       k + 1, change, remaining, tau_S)
@@ -478,6 +494,7 @@ class ImplicitCoupled:
                 if newton_its > self.newton_max:  # as many as solver.coupled = "direct" may take
                     break
                 self.w.x.array[:] += f
+                self._clip_c()
                 tau_S += d_tau
                 refresh = True
                 continue
@@ -514,6 +531,7 @@ class ImplicitCoupled:
                 for gj, a, b in zip(gamma, dX, dG):
                     x_new -= gj * (a + b)
             self.w.x.array[:], tau_S = x_new[:-1], x_new[-1]
+            self._clip_c()
         raise SolverError(f"coupled step: the Anderson iteration did not converge in {k + 1} iterations "
                           f"({self.refreshes} Jacobians so far; last change of phi or c {change:.3g} > "
                           f"solver.newton_tol = {self.newton_tol:g}) at t = {s.t:.6g}, dt = {dt:g}; reduce time.dt")

@@ -139,7 +139,7 @@ class Diagnostics:
             "volume": H * dx,
             "area": e["S"] * dx,
             "ld": z * (1 + c) / 2 * dx,
-            "perimeter": E.perimeter_density(phi, c, i.eps_phi, i.eps_c) * dx,
+            "perimeter": E.perimeter_density(phi, c, i.eps_phi, i.eps_c, p) * dx,
             "E_bend": e["bending"] * dx,
             "E_bend_sharp": e["bending_sharp"] * dx,
             "E_surf": e["surface"] * dx,

@@ -50,7 +50,7 @@ from __future__ import annotations
 import ufl
 
 from femvesicle.forms import energy as E
-from femvesicle.forms.energy import ETA, fprime, fsecond, mobility, zeta
+from femvesicle.forms.energy import ETA, mobility, zeta
 
 
 def quadrature_degrees(degree: int = 1) -> tuple[int, int]:
@@ -77,21 +77,34 @@ def chemical_potential(c, c_old, omega, z, v, phys, eps_phi, eps_c, delta, eta_c
 
         ∫ e_κσ'(cⁿ) v + Cn η_c ∫ [ z (f'(cⁿ) + s (c − cⁿ)) v/ε_c + ε_c (ζ + δ) ∇c·∇v ]
 
-    with s = f''(cⁿ) (``c_well = "taylor"``, the paper's Step 2) or s = WELL_STABILIZATION
+    with f the composition's well ``energy.f_c`` (the double well, or the log well with
+    physics.c_potential = "log"), s = f''(cⁿ) (``c_well = "taylor"``, the paper's Step 2) or s = WELL_STABILIZATION
     (``"stabilized"``: the slope is never negative, so the c system stays positive definite
-    where cⁿ is in the spinodal range |cⁿ| < 1/√3; docs/composition.md).
+    where cⁿ is in the spinodal range |cⁿ| < 1/√3; docs/composition.md), or, with
+    ``"implicit"``, f'(c) itself at the unknown c (nonlinear: the coupled Newton step only;
+    the log well needs it, since a slope from cⁿ does not see its singularity).
     e_κσ = ``energy.coupling_density`` at ζ = z, ω = ωⁿ⁺¹ (module docstring), its bending
     part κ'(cⁿ) ω²/(2ε_φ Ca) times ``energy.membrane_weight(z)``."""
-    if c_well not in ("taylor", "stabilized"):
-        raise ValueError(f"chemical_potential: c_well = {c_well!r} is not 'taylor' or 'stabilized'")
+    if c_well not in ("taylor", "stabilized", "implicit"):
+        raise ValueError(f"chemical_potential: c_well = {c_well!r} is not 'taylor', 'stabilized' or 'implicit'")
+    if c_well == "implicit" and isinstance(c, ufl.Argument):
+        raise ValueError("chemical_potential: c_well = 'implicit' makes the ω_c row nonlinear in c; it needs "
+                         "the coupled Newton step (solver.coupling = 'implicit'), not a trial function")
     # the bending part weighted by membrane_weight(ζ) (its docstring: why), the surface part ∝ ζ already
     e1 = (E.d(lambda s: E.bending_density(omega, s, phys, eps_phi), c_old) * E.membrane_weight(z)
           + E.d(lambda s: E.coupling_density(s, omega, z, phys, eps_phi) - E.bending_density(omega, s, phys, eps_phi),
                 c_old))
+    if c_well == "stabilized" and getattr(phys, "c_potential", "quartic") != "quartic":
+        raise ValueError("chemical_potential: c_well = 'stabilized' is written for the double well "
+                         "(physics.c_potential = 'quartic'); the log well has no bounded f''")
     well = phys.Cn * eta_c * z / eps_c
-    slope = fsecond(c_old) if c_well == "taylor" else WELL_STABILIZATION
-    a = well * slope * c * v + phys.Cn * eta_c * eps_c * (z + delta) * ufl.inner(ufl.grad(c), ufl.grad(v))
-    return a, (e1 + well * (fprime(c_old) - slope * c_old)) * v
+    fc = lambda s: E.f_c(s, phys)  # noqa: E731 - the composition's well (f or f_log)
+    grad_term = phys.Cn * eta_c * eps_c * (z + delta) * ufl.inner(ufl.grad(c), ufl.grad(v))
+    if c_well == "implicit":  # f'(c) at the iterate: Newton's Jacobian carries f''(c)
+        return well * E.d(fc, c) * v + grad_term, e1 * v
+    slope = E.d(fc, c_old, order=2) if c_well == "taylor" else WELL_STABILIZATION
+    a = well * slope * c * v + grad_term
+    return a, (e1 + well * (E.d(fc, c_old) - slope * c_old)) * v
 
 
 def composition_forms(W, c_old, phi_new, phi_old, omega, u, phys, eps_phi, eps_c, dt, delta,

@@ -6,7 +6,8 @@ below), solved as one nonlinear system per step by Newton's method
 with the exact Jacobian (``ufl.derivative`` of ``coupled_residual``). Only the
 advection ∇·(uⁿ⊗uⁿ), the penalty tension τ_pen, and (as in the paper's Step 2) the
 mobility m(cⁿ), κ'(cⁿ), σ'(cⁿ) and the Taylor expansion of f'(c) about cⁿ (or its stabilized
-form, interface.c_well) are from tⁿ.
+form, interface.c_well) are from tⁿ; with interface.c_well = "implicit" f'(c) is taken at
+the iterate (the log well, physics.c_potential = "log").
 The momentum equation is multiplied by Re (viscous units: p̂ = Re p, λ̂ = Re λ):
 
     Re (u − uⁿ)/Δt + Re ∇·(uⁿ⊗uⁿ) = ∇·(μ(φ)D(u)) − ∇p̂ + ∇·(ζ(φ)P(φ)λ̂) − φ∇g − ζ(φ)c∇ω_c

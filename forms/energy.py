@@ -16,6 +16,7 @@ energy monitor evaluate.
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -29,6 +30,92 @@ ETA = 3.0 / (2.0 * math.sqrt(2.0))
 def f(s):
     """Double well f(s) = (1 − s²)²/4."""
     return (1 - s**2) ** 2 / 4
+
+
+# ------------------------------------------------------------ the composition's well
+#: The logarithmic well's argument x = c* c is continued beyond |x| = 1 − LOG_CUT by its
+#: second-order Taylor polynomial there (C², defined for every c): a Newton iterate may step
+#: past the singularity. Its curvature there, A c*² θ/(2 LOG_CUT) ≈ 3·10³ (θ = 0.5), holds c
+#: within ~1 % of the bound 1/c* against the drives met (f' ~ 20-50 at Ca = 0.035-0.1). With
+#: 10⁻⁶ (3·10⁵) Newton did not converge in the first step of the 2D V3 analogue even at Ca = 1.
+LOG_CUT = 1e-4
+
+
+def _entropy(x):  # (1 + x) ln(1 + x) + (1 − x) ln(1 − x) for |x| < 1
+    if isinstance(x, ufl.core.expr.Expr):
+        return (1 + x) * ufl.ln(1 + x) + (1 - x) * ufl.ln(1 - x)
+    return (1 + x) * np.log(1 + x) + (1 - x) * np.log(1 - x)
+
+
+@functools.lru_cache(maxsize=None)
+def log_well_constants(theta: float) -> tuple[float, float, float]:
+    """(c*, A, g*) of ``f_log`` for the temperature ratio θ = θ/θ_c in (0, 1).
+
+    c* solves θ artanh(c*) = c* (the minima of θ/2 h(x) − x²/2); A is set by
+    ∫₋₁¹ √(2 f_log) dc = 2√2/3, the double well's value, so that η = 3/(2√2) still makes
+    ∫ζ_c = 1 across an equilibrium l_o/l_d interface and Cn keeps its meaning (the line
+    tension); g* = θ/2 h(c*) − c*²/2 puts the minima at f = 0."""
+    if not 0.0 < theta < 1.0:
+        raise ValueError(f"log_well_constants: theta = {theta} must be in (0, 1)")
+    lo, hi = 1e-12, 1.0 - 1e-16  # bisection on θ artanh(c) − c: < 0 near 0, > 0 near 1
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if theta * math.atanh(mid) < mid else (lo, mid)
+    cs = 0.5 * (lo + hi)
+    g_star = theta / 2 * _entropy(cs) - cs**2 / 2
+    x, w = np.polynomial.legendre.leggauss(400)
+    g = theta / 2 * _entropy(cs * x) - (cs * x) ** 2 / 2 - g_star
+    integral = float(np.sum(w * np.sqrt(2 * np.maximum(g, 0.0))))
+    return cs, (2 * math.sqrt(2) / 3 / integral) ** 2, g_star
+
+
+def f_log(c, theta):
+    """Logarithmic (Flory–Huggins) well in c, rescaled so that its minima are c = ±1:
+
+        f_log(c) = A [ θ/2 ((1 + x) ln(1 + x) + (1 − x) ln(1 − x)) − x²/2 − g* ],  x = c* c,
+
+    with c*, A, g* from ``log_well_constants(θ)``. It is singular at c = ±1/c* (1.044 for
+    θ = 0.5), so the composition stays within that bound whatever drives it; beyond
+    |x| = 1 − LOG_CUT it is continued by its Taylor polynomial (``LOG_CUT``). Chosen by
+    physics.c_potential = "log" (docs/choices.md: why)."""
+    cs, A, g_star = log_well_constants(float(theta))
+    x = cs * c
+    b = 1.0 - LOG_CUT
+    if isinstance(c, ufl.core.expr.Expr):
+        xb = ufl.max_value(ufl.min_value(x, b), -b)
+    else:
+        x = np.asarray(x)
+        xb = np.where(np.real(x) > b, b, np.where(np.real(x) < -b, -b, x))
+    # h(x_b) + h'(x_b)(x − x_b) + h''(x_b)(x − x_b)²/2: h itself where |x| ≤ b
+    if isinstance(c, ufl.core.expr.Expr):
+        h1 = ufl.ln((1 + xb) / (1 - xb))
+    else:
+        h1 = np.log((1 + xb) / (1 - xb))
+    h = _entropy(xb) + h1 * (x - xb) + (x - xb) ** 2 / (1 - xb**2)
+    out = A * (theta / 2 * h - x**2 / 2 - g_star)
+    return out if isinstance(c, ufl.core.expr.Expr) or np.ndim(out) else out[()]
+
+
+#: ``log_clip``: how far past the log well's singular bound 1/c* the coupled iteration lets
+#: an iterate's c go (there f'_log ≈ 3·10³ at θ = 0.5). Measured on the 2D V3 analogue, 40
+#: steps of 2·10⁻⁴ at Ca = 0.1 and 0.035: at h = ε the margins 0.5, 1 and 2 give the same
+#: steps; at h = 2ε only 1 ran both (0.5 stalls, 2 and 4 diverge); without a clip the
+#: first step diverges at Ca = 0.035 (docs/choices.md, "The log well").
+LOG_CLIP_MARGIN = 1.0
+
+
+def log_clip(theta: float) -> float:
+    """The bound the coupled iteration clips c to with the log well: 1/c* + LOG_CLIP_MARGIN
+    (femvesicle.coupled ``_clip_c``)."""
+    return 1.0 / log_well_constants(float(theta))[0] + LOG_CLIP_MARGIN
+
+
+def f_c(c, phys):
+    """The composition's well: f(c) (the paper's double well, physics.c_potential =
+    "quartic") or ``f_log(c, physics.c_log_theta)`` ("log"). ζ_c and the ω_c row read it."""
+    if getattr(phys, "c_potential", "quartic") == "log":
+        return f_log(c, phys.c_log_theta)
+    return f(c)
 
 
 #: tanh's argument in ``saturate`` is capped here (tanh(20) = 1 − 8·10⁻¹⁸): see its comment.
@@ -129,9 +216,15 @@ def area_tension(S, S0, M_s):  # τ = d/dS of the area penalty: M_s (S − S₀)
 
 
 # ------------------------------------------------------------ deltas and curvature
-def zeta(s, eps, eta=ETA):
-    """Regularized surface delta ζ(s) = η ( f(s)/ε + ε|∇s|²/2 ); ζ_φ for s = φ, ζ_c for s = c."""
-    return eta * (f(s) / eps + eps * ufl.inner(ufl.grad(s), ufl.grad(s)) / 2)
+def zeta(s, eps, eta=ETA, well=f):
+    """Regularized surface delta ζ(s) = η ( f(s)/ε + ε|∇s|²/2 ); ζ_φ for s = φ, ζ_c for s = c
+    (``zeta_c``: with the composition's well)."""
+    return eta * (well(s) / eps + eps * ufl.inner(ufl.grad(s), ufl.grad(s)) / 2)
+
+
+def zeta_c(c, eps_c, phys, eta=ETA):
+    """ζ_c = η ( f_c(c)/ε_c + ε_c|∇c|²/2 ), f_c the composition's well (``f_c``)."""
+    return zeta(c, eps_c, eta, well=lambda s: f_c(s, phys))
 
 
 def omega_rhs(phi, v, eps, eta=ETA):
@@ -172,7 +265,7 @@ def bending_sharp_density(omega, c, phys, eps, eta=ETA):
 
 def tension_density(c, phys, eps_c):
     """Cs σ(c) + Cn ζ_c(c): the surface and line energies per unit ζ_φ (their ∂/∂ζ_φ)."""
-    return phys.Cs * sigma_of(c, phys) + phys.Cn * zeta(c, eps_c)
+    return phys.Cs * sigma_of(c, phys) + phys.Cn * zeta_c(c, eps_c, phys)
 
 
 #: ζ_φ at which membrane_weight is 1/2: where ζ_φ is below it the bending energy's c-derivative
@@ -209,7 +302,7 @@ def surface_density(phi, c, phys, eps_phi):
 
 def line_density(phi, c, phys, eps_phi, eps_c):
     """Cn ζ_c ζ_φ."""
-    return phys.Cn * zeta(c, eps_c) * zeta(phi, eps_phi)
+    return phys.Cn * zeta_c(c, eps_c, phys) * zeta(phi, eps_phi)
 
 
 def kinetic_density(u, phys):
@@ -233,6 +326,7 @@ def terms(phi, omega, c, u, phys, eps_phi, eps_c) -> dict:
     return out
 
 
-def perimeter_density(phi, c, eps_phi, eps_c):
-    """ζ_φ ζ_c: its integral is the total l_o/l_d line length (2D: number of points)."""
-    return zeta(phi, eps_phi) * zeta(c, eps_c)
+def perimeter_density(phi, c, eps_phi, eps_c, phys=None):
+    """ζ_φ ζ_c: its integral is the total l_o/l_d line length (2D: number of points); ζ_c with
+    the well of ``phys`` (None: the double well)."""
+    return zeta(phi, eps_phi) * (zeta(c, eps_c) if phys is None else zeta_c(c, eps_c, phys))

@@ -116,6 +116,11 @@ BAD = [
     ("[vesicle]\naxes = [1.0]\n", ["vesicle.axes", "2"]),
     ("[mesh]\nvelocity_degree = 1\n", ["mesh.velocity_degree = 1", "solver.coupling"]),
     ("[mesh]\nvelocity_degree = 3\n", ["mesh.velocity_degree", "1 or 2"]),
+    ("[physics]\nc_potential = \"log\"\n", ["physics.c_potential = 'log'", "interface.c_well = \"implicit\""]),
+    ("[interface]\nc_well = \"implicit\"\n", ["interface.c_well = \"implicit\"", "coupling = 'split'"]),
+    ("[interface]\nc_well = \"implicit\"\n[solver]\ncoupling = \"implicit\"\n",
+     ["interface.c_well = \"implicit\"", "flow = 'none'"]),
+    ("[physics]\nc_log_theta = 1.0\n", ["physics.c_log_theta", "(0, 1)"]),
     ("mesh = 3\n", ["[mesh]", "table"]),
     ("[mesh\n", ["not valid TOML"]),
 ]

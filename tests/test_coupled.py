@@ -173,6 +173,105 @@ def test_quiescent_energy_with_saturated_heterogeneous_laws():
     assert max(c_max) > 1.05, c_max  # the saturated branch is reached
 
 
+LOG_WELL = ["physics.c_potential='log'", "physics.c_saturation=0", "interface.c_well='implicit'"]
+#: Δt of the quiescent log-well test: at 0.01 its first step diverges, and Δt doubling from
+#: 0.002 diverges at 0.008 (docs/choices.md, "The log well": a limit of Newton with it)
+DT_LOG = (0.002,) * 8
+
+
+#: the 2D analogue of V3 (configs/v3_small.toml in 2D: the ellipse (1, 0.565), ε = 0.1, u in
+#: P1, the area by the penalty), without h_membrane: 0.2 (2ε) or 0.1 (ε) per test
+V3_2D = ["mesh.dim=2", "mesh.half_lengths=[2.0,2.0]", "vesicle.shape='ellipse'", "vesicle.axes=[1.0,0.565]",
+         "interface.eps_phi=0.1", "interface.eps_c=0.1", "mesh.h_bulk=1.0", "mesh.band_width=0.25",
+         "mesh.velocity_degree=1", "solver.area='penalty'"]
+
+
+def v3_2d_state(extra):
+    """(cfg, State, mesh and facets) of the 2D V3 analogue with the overrides ``extra``."""
+    from femvesicle.initial import initial_state
+    from femvesicle.meshes.box import mesh_from_config
+    cfg = config.load(Path(__file__).resolve().parent.parent / "configs" / "v3_small.toml", [*V3_2D, *extra])
+    msh, _, facets = mesh_from_config(COMM, cfg)
+    return cfg, initial_state(msh, facets, cfg), (msh, facets)
+
+
+def v3_2d_steps(extra, steps, dt=2e-4):
+    """(cfg, State) after ``steps`` coupled steps of length dt of the 2D V3 analogue."""
+    cfg, st, _ = v3_2d_state(extra)
+    step = ImplicitCoupled(st, cfg)
+    try:
+        for _ in range(steps):
+            step.advance(dt)
+            st.step, st.t = st.step + 1, st.t + dt
+    finally:
+        step.destroy()
+    return cfg, st
+
+
+def test_quiescent_energy_with_the_log_well():
+    """The energy law with the log well (physics.c_potential = "log", f'(c) at the new c:
+    interface.c_well = "implicit"): κ_B = 0.65, Ca = 0.1, walls at rest, Δt = 0.002 (``DT_LOG``), the
+    paper's linear laws. F is non-increasing at every step, ∫ζ(φ)c is conserved, and c on the
+    membrane stays within the well's bound 1/c* (1.044) up to its stiff continuation, where
+    the double well with saturated laws put it above 1.05 in the same steps (the test above)."""
+    cfg, st, step = coupled(["physics.flow='quiescent'", "physics.Ca=0.1", "physics.kappa_B=0.65",
+                             "mesh.velocity_degree=1", *LOG_WELL])
+    set_omega(st, cfg, method="projection")
+    energy = EnergyMonitor(st, cfg)
+    m0 = integral(st, surface_mass(st, cfg))
+    F, c_max = [energy()], []
+    for dt in DT_LOG:
+        step.advance(dt)
+        st.step, st.t = st.step + 1, st.t + dt
+        F.append(energy())
+        c_max.append(COMM.allreduce(float(np.abs(st.c.x.array[np.abs(st.phi.x.array) < 0.9]).max(initial=0.0)),
+                                    op=MPI.MAX))
+    step.destroy()
+    assert np.diff(F).max() <= 1e-12 * abs(F[0]), np.diff(F)
+    assert abs(integral(st, surface_mass(st, cfg)) - m0) <= 1e-12 * mass_scale(st, cfg)
+    bound = 1 / E.log_well_constants(0.5)[0]
+    assert max(c_max) <= bound + 0.02, (c_max, bound)
+
+
+def test_log_well_holds_c_where_the_double_well_lets_it_run():
+    """Section 4.1's parameters at Ca = 0.035 on the 2D V3 analogue (h = ε = 0.1), 40 steps
+    of 2·10⁻⁴ in shear. With the log well c stays within 1.1 on the membrane and in the outer
+    profile 0.9 < |φ| < 0.99 (measured 1.07) and within 1.2 everywhere (1.13), while with the
+    double well and saturated κ(c), σ(c) the first step of the same length diverges (at
+    10⁻⁴ it runs, and c reaches −1.8 on the membrane and −2.2 in the outer profile:
+    docs/choices.md, "The log well")."""
+    def c_sizes(extra, steps):
+        _, st = v3_2d_steps(["mesh.h_membrane=0.1", "physics.Ca=0.035", *extra], steps)
+        phi, c = st.phi.x.array, st.c.x.array
+        outer = (np.abs(phi) > 0.9) & (np.abs(phi) < 0.99)
+        big = lambda a: COMM.allreduce(float(np.abs(a).max(initial=0.0)), op=MPI.MAX)  # noqa: E731
+        return big(c[np.abs(phi) < 0.9]), big(c[outer]), big(c)
+
+    membrane, outer, everywhere = c_sizes(LOG_WELL, 40)
+    assert membrane <= 1.1 and outer <= 1.1 and everywhere <= 1.2, (membrane, outer, everywhere)
+    with pytest.raises(SolverError, match="diverged"):  # the double well, saturated laws, the same Δt
+        c_sizes(["physics.c_saturation=0.1"], 1)
+
+
+def test_log_well_iterates_need_the_clip(monkeypatch):
+    """The clip of the iterate's c (coupled._clip_c, at 1/c* + energy.LOG_CLIP_MARGIN) is what
+    lets the first step at Ca = 0.035 converge: without it (a margin of 10³) Newton diverges."""
+    from femvesicle.initial import initial_state
+    cfg, _, (msh, facets) = v3_2d_state(["mesh.h_membrane=0.1", "physics.Ca=0.035", *LOG_WELL])
+    for margin, converges in ((1e3, False), (E.LOG_CLIP_MARGIN, True)):
+        monkeypatch.setattr(E, "LOG_CLIP_MARGIN", margin)
+        st = initial_state(msh, facets, cfg)
+        step = ImplicitCoupled(st, cfg)
+        try:
+            if converges:
+                step.advance(2e-4)
+            else:
+                with pytest.raises(SolverError, match="diverged"):
+                    step.advance(2e-4)
+        finally:
+            step.destroy()
+
+
 def test_area_held_in_shear_and_penalty_shrinks_it():
     """In shear the multiplier holds S to first order (|S/S₀ − 1| ~ 1e-6); the penalty alone
     lets surface tension shrink it toward −Cs/M_s = −1.35 %."""
@@ -396,17 +495,10 @@ def test_bending_heterogeneity_at_low_ca_first_step():
     weighted by energy.membrane_weight(ζ); unweighted, it drove c off the membrane (ζ ≈ 0)
     to O(100) through the δ-regularized rows, and Newton diverged at any Δt (update 7.5 at
     Δt = 10⁻⁵ here)."""
-    over = ["mesh.dim=2", "mesh.half_lengths=[2.0,2.0]", "vesicle.shape='ellipse'", "vesicle.axes=[1.0,0.565]",
-            "interface.eps_phi=0.1", "interface.eps_c=0.1", "mesh.h_membrane=0.2", "mesh.h_bulk=1.0",
-            "mesh.band_width=0.25", "mesh.velocity_degree=1", "solver.area='penalty'", "solver.coupled='direct'"]
     v3 = Path(__file__).resolve().parent.parent / "configs" / "v3_small.toml"
-    cfg = config.load(v3, over)
+    cfg = config.load(v3, V3_2D)
     assert (cfg.physics.kappa_B, cfg.physics.Ca, cfg.physics.Cn) == (0.65, 0.03, 0.05)
-    cfg = config.load(v3, [*over, "physics.Ca=0.035"])
-    from femvesicle.initial import initial_state
-    from femvesicle.meshes.box import mesh_from_config
-    msh, _, facets = mesh_from_config(COMM, cfg)
-    st = initial_state(msh, facets, cfg)
+    cfg, st, _ = v3_2d_state(["mesh.h_membrane=0.2", "solver.coupled='direct'", "physics.Ca=0.035"])
     step = ImplicitCoupled(st, cfg)
     step.advance(1e-5)
     assert step.newton_its <= 10
@@ -425,24 +517,8 @@ def test_saturated_laws_carry_low_ca_bending_heterogeneity():
     bending energy is unbounded below. Read through saturate(c, 0.1), κ stays ≥ κ(1.1) > 0: 40
     steps converge and c at the tips stays within 1.2 (docs/choices.md, "κ(c) and σ(c) outside
     [−1, 1]")."""
-    from femvesicle.initial import initial_state
-    from femvesicle.meshes.box import mesh_from_config
-    over = ["mesh.dim=2", "mesh.half_lengths=[2.0,2.0]", "vesicle.shape='ellipse'", "vesicle.axes=[1.0,0.565]",
-            "interface.eps_phi=0.1", "interface.eps_c=0.1", "mesh.h_membrane=0.2", "mesh.h_bulk=1.0",
-            "mesh.band_width=0.25", "mesh.velocity_degree=1", "solver.area='penalty'", "physics.Ca=0.1"]
-    v3 = Path(__file__).resolve().parent.parent / "configs" / "v3_small.toml"
-
     def advance_steps(delta, steps):
-        cfg = config.load(v3, [*over, f"physics.c_saturation={delta}"])
-        msh, _, facets = mesh_from_config(COMM, cfg)
-        st = initial_state(msh, facets, cfg)
-        step = ImplicitCoupled(st, cfg)
-        try:
-            for _ in range(steps):
-                step.advance(2e-4)
-                st.step, st.t = st.step + 1, st.t + 2e-4
-        finally:
-            step.destroy()
+        cfg, st = v3_2d_steps(["mesh.h_membrane=0.2", "physics.Ca=0.1", f"physics.c_saturation={delta}"], steps)
         phi, c = st.phi.x.array, st.c.x.array
         outer = (np.abs(phi) > 0.9) & (np.abs(phi) < 0.99)
         kappa_min = COMM.allreduce(float(E.kappa_of(c[outer], cfg.physics).min(initial=np.inf)), op=MPI.MIN)

@@ -8,6 +8,7 @@ energy written with the same laws, and the no-flow free energy still decreases.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -227,3 +228,79 @@ def test_no_flow_energy_decreases_with_nonlinear_laws(monkeypatch):
     assert F[-1] < F[0]
     change = COMM.allreduce(float(np.abs(c_nonlinear - c_linear).max()), op=MPI.MAX)
     assert change > 1e-4, change
+
+
+@pytest.mark.parametrize("theta", [0.3, 0.5, 0.7])
+def test_log_well_has_the_double_wells_minima_and_line_tension(theta):
+    """f_log (physics.c_potential = "log"): minima f = f' = 0 at c = ±1 (the phases keep the
+    paper's κ(±1), σ(±1)), even, positive between, and ∫₋₁¹ √(2f) dc = 2√2/3 as for the double
+    well, so that η = 3/(2√2) still normalizes ζ_c and Cn is the same line tension. Its
+    singular bound 1/c* is where θ artanh(x) = x puts the minima of the unscaled well."""
+    cs, _, _ = E.log_well_constants(theta)
+    assert theta * math.atanh(cs) == pytest.approx(cs, rel=1e-12)
+    fl = lambda s: E.f_log(s, theta)  # noqa: E731
+    for edge in (-1.0, 1.0):
+        assert fl(edge) == pytest.approx(0.0, abs=1e-12)
+        assert E.d(fl, edge) == pytest.approx(0.0, abs=1e-10)
+    c = np.linspace(-0.999, 0.999, 2001)
+    assert (fl(c) > 0).all() and np.allclose(fl(-c), fl(c), atol=1e-14)
+    x, w = np.polynomial.legendre.leggauss(400)
+    assert float(np.sum(w * np.sqrt(2 * np.maximum(fl(x), 0)))) == pytest.approx(2 * math.sqrt(2) / 3, rel=1e-10)
+    # the quartic's own value, the reference of the normalization
+    assert float(np.sum(w * np.sqrt(2 * E.f(x)))) == pytest.approx(2 * math.sqrt(2) / 3, rel=1e-12)
+    with pytest.raises(ValueError, match="theta"):
+        E.log_well_constants(1.0)
+
+
+def test_log_well_continuation_is_twice_differentiable_and_stiff():
+    """Past |c* c| = 1 − LOG_CUT the well is its Taylor polynomial: f, f' and f'' continuous
+    there (one-sided values agree to the step), f'' of the order A c*² θ/(2 LOG_CUT) beyond
+    it, so that f' grows steeply past the bound 1/c*; the UFL expression and the numeric one
+    agree, and stay finite far out, where a Newton iterate can put c."""
+    theta = 0.5
+    cs, A, _ = E.log_well_constants(theta)
+    fl = lambda s: E.f_log(s, theta)  # noqa: E731
+    fp = lambda s: E.d(fl, s)  # noqa: E731
+    b = (1 - E.LOG_CUT) / cs
+    stiff = A * cs**2 * theta / (2 * E.LOG_CUT)
+    step = 1e-9
+    for sign in (-1.0, 1.0):
+        lo, hi = sign * (b - step), sign * (b + step)
+        # a jump would show as a difference far above the one the slope makes over 2·step
+        assert abs(fl(hi) - fl(lo)) <= 1.01 * abs(fp(sign * b)) * 2 * step
+        assert abs(fp(hi) - fp(lo)) <= 1.01 * stiff * 2 * step
+        h = 1e-7  # f'' continuous: one-sided difference quotients of f' agree
+        assert (fp(hi + h) - fp(hi)) / h == pytest.approx((fp(lo) - fp(lo - h)) / h, rel=1e-3)
+    assert (fp(b + 0.01) - fp(b)) / 0.01 == pytest.approx(stiff, rel=1e-3)
+    assert fp(1 / cs) > 1.0 and fp(1 / cs + 0.05) > 0.05 * stiff
+    msh = mesh.create_interval(COMM, 2400, [-1.2, 1.2])
+    V = fem.FunctionSpace(msh, ("Lagrange", 1))
+    ch = fem.Function(V)
+    ch.interpolate(lambda x: x[0])
+    xs = np.linspace(-1.2, 1.2, 240001)
+    dx = ufl.dx(metadata={"quadrature_degree": 6})
+    assert assemble(E.f_log(ch, theta) * dx) == pytest.approx(np.trapz(fl(xs), xs), rel=1e-6)
+    assert assemble(E.d(fl, ch) ** 2 * dx) == pytest.approx(np.trapz(fp(xs) ** 2, xs), rel=1e-5)
+    far = fem.Function(V)
+    far.interpolate(lambda x: 100 * x[0])
+    for order in (0, 1, 2):
+        assert np.isfinite(assemble((E.f_log(far, theta) if order == 0 else E.d(fl, far, order=order)) * ufl.dx))
+
+
+def test_log_well_is_read_by_the_line_energy_and_zeta_c():
+    """physics.c_potential selects the well of ζ_c: the line energy and the perimeter read
+    f_log with "log" and the double well by default, and they differ where c is between the
+    phases."""
+    quartic = make_cfg()
+    # the laws read only the physics: the log well's step (c_well = "implicit", the coupled
+    # step) is not needed to evaluate them
+    log = dataclasses.replace(quartic, physics=dataclasses.replace(quartic.physics, c_potential="log"))
+    st = ellipse_state(quartic)
+    i = quartic.interface
+    lines = [assemble(E.line_density(st.phi, st.c, cfg.physics, i.eps_phi, i.eps_c) * ufl.dx) for cfg in (quartic, log)]
+    per = assemble(E.perimeter_density(st.phi, st.c, i.eps_phi, i.eps_c, log.physics) * ufl.dx)
+    by_hand = assemble(E.zeta(st.phi, i.eps_phi) * E.ETA * (E.f_log(st.c, 0.5) / i.eps_c + i.eps_c
+                       * ufl.inner(ufl.grad(st.c), ufl.grad(st.c)) / 2) * ufl.dx)
+    assert per == pytest.approx(by_hand, rel=1e-12)
+    assert lines[1] == pytest.approx(log.physics.Cn * by_hand, rel=1e-12)
+    assert abs(lines[1] - lines[0]) > 1e-3 * lines[0]
