@@ -255,13 +255,21 @@ def test_example_sweep_files_load():
             swp = sw.load_sweep(f)
             assert swp.base.parent == ROOT / "configs", f
             assert all(p.cfg.output.checkpoint_every > 0 for p in swp.points), f
-            if f.stem.startswith(("v3", "v4")) and not f.stem.endswith("_2d"):  # the phase diagrams: 3D, >= 3 x 5 points
+            if f.stem.startswith(("v3", "v4")) and "_2d" not in f.stem:  # the phase diagrams: 3D, >= 3 x 5 points
                 assert len(swp.points) >= 15 and all(p.cfg.mesh.dim == 3 for p in swp.points), f
         # the 2D analogue of V3: 2D, the saturated laws, Ca >= 0.1 (below it c holds Δt at dt_min)
         v3 = sw.load_sweep(ROOT / "configs" / "sweeps" / "v3_2d.toml")
         assert all(p.cfg.mesh.dim == 2 and p.cfg.physics.c_saturation > 0 and p.cfg.physics.Ca >= 0.1
                    for p in v3.points)
         assert sorted({p.cfg.physics.kappa_B for p in v3.points}) == [0.25, 0.45, 0.65, 0.85]
+        # ... and in the low-Ca belt with the log well: 2D, the paper's linear laws, Ca across
+        # the paper's transitions 0.027 <~ Ca <~ 0.043 (kappa_B = 0.65)
+        low = sw.load_sweep(ROOT / "configs" / "sweeps" / "v3_2d_log.toml")
+        assert all(p.cfg.mesh.dim == 2 and p.cfg.physics.c_potential == "log" and p.cfg.physics.c_saturation == 0
+                   and p.cfg.interface.c_well == "implicit" for p in low.points)
+        cas = sorted({p.cfg.physics.Ca for p in low.points})
+        assert cas[0] < 0.027 and cas[-1] > 0.043 and sum(0.027 <= ca <= 0.043 for ca in cas) >= 1
+        assert len(low.points) >= 20
         for name, eps in (("v2_2d", 0.1), ("v2_2d_eps005", 0.05)):
             v2 = sw.load_sweep(ROOT / "configs" / "sweeps" / f"{name}.toml")
             # section 3.2's three vesicles (MODEL.md V2): (d2, a_ld, Cn), at Ca = 36
