@@ -3,9 +3,9 @@
     F = Re ∫ ½|u|² + (1/Ca) ∫ κ(c) ω²/(2ε_φ) + Cs ∫ σ(c) ζ_φ + Cn ∫ ζ_c ζ_φ
         + (M_s/2)(S − S₀)²/S₀
 
-Every constitutive law (f, κ(c), σ(c), μ(φ), m(s), the area penalty) is defined
-here once. Its derivatives are never written by hand: ``d(law, x)`` differentiates
-the law with UFL (``ufl.variable`` + ``ufl.diff``, as dolfinx's Cahn–Hilliard demo
+Every constitutive law (f, the composition's well f_c: f or f_log, κ(c), σ(c), μ(φ),
+m(s), the area penalty) is defined here once. Its derivatives are never written by
+hand: ``d(law, x)`` differentiates the law with UFL (``ufl.variable`` + ``ufl.diff``, as dolfinx's Cahn–Hilliard demo
 does), or with a complex step for plain numbers. The split steps and the
 diagnostics all read these definitions, so editing a law here (for example
 ``kappa`` to a nonlinear bending law) changes the solver, its derivatives and what
@@ -75,8 +75,8 @@ def f_log(c, theta):
         f_log(c) = A [ θ/2 ((1 + x) ln(1 + x) + (1 − x) ln(1 − x)) − x²/2 − g* ],  x = c* c,
 
     with c*, A, g* from ``log_well_constants(θ)``. It is singular at c = ±1/c* (1.044 for
-    θ = 0.5), so the composition stays within that bound whatever drives it; beyond
-    |x| = 1 − LOG_CUT it is continued by its Taylor polynomial (``LOG_CUT``). Chosen by
+    θ = 0.5), so no drive takes c far past that bound; beyond |x| = 1 − LOG_CUT it is
+    continued by its Taylor polynomial (``LOG_CUT``: within ~1 % of the bound). Chosen by
     physics.c_potential = "log" (docs/choices.md: why)."""
     cs, A, g_star = log_well_constants(float(theta))
     x = cs * c
