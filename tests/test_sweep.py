@@ -262,11 +262,12 @@ def test_example_sweep_files_load():
         assert all(p.cfg.mesh.dim == 2 and p.cfg.physics.c_saturation > 0 and p.cfg.physics.Ca >= 0.1
                    for p in v3.points)
         assert sorted({p.cfg.physics.kappa_B for p in v3.points}) == [0.25, 0.45, 0.65, 0.85]
-        # ... and in the low-Ca belt with the log well: 2D, the paper's linear laws, Ca across
-        # the paper's transitions 0.027 <~ Ca <~ 0.043 (kappa_B = 0.65)
+        # ... and in the low-Ca belt with the log well: 2D, the paper's linear laws, the area by
+        # the multiplier (the penalty lost 3-5 % there), Ca across the paper's transitions
+        # 0.027 <~ Ca <~ 0.043 (kappa_B = 0.65)
         low = sw.load_sweep(ROOT / "configs" / "sweeps" / "v3_2d_log.toml")
         assert all(p.cfg.mesh.dim == 2 and p.cfg.physics.c_potential == "log" and p.cfg.physics.c_saturation == 0
-                   and p.cfg.interface.c_well == "implicit" for p in low.points)
+                   and p.cfg.interface.c_well == "implicit" and p.cfg.solver.area == "multiplier" for p in low.points)
         cas = sorted({p.cfg.physics.Ca for p in low.points})
         assert cas[0] < 0.027 and cas[-1] > 0.043 and sum(0.027 <= ca <= 0.043 for ca in cas) >= 1
         assert len(low.points) >= 20
