@@ -212,8 +212,8 @@ def test_quiescent_energy_with_the_log_well():
     """The energy law with the log well (physics.c_potential = "log", f'(c) at the new c:
     interface.c_well = "implicit"): κ_B = 0.65, Ca = 0.1, walls at rest, Δt = 0.002 (``DT_LOG``), the
     paper's linear laws. F is non-increasing at every step, ∫ζ(φ)c is conserved, and c on the
-    membrane stays within the well's bound 1/c* (1.044) up to its stiff continuation, where
-    the double well with saturated laws put it above 1.05 in the same steps (the test above)."""
+    membrane stays within the well's bound 1/c* (1.044) up to its stiff continuation (the
+    double well with saturated laws puts it above 1.05 at Δt = 0.05: the test above)."""
     cfg, st, step = coupled(["physics.flow='quiescent'", "physics.Ca=0.1", "physics.kappa_B=0.65",
                              "mesh.velocity_degree=1", *LOG_WELL])
     set_omega(st, cfg, method="projection")
