@@ -470,6 +470,36 @@ def validate(cfg: Config) -> None:
         _check(c.n_domains in (6, 12), f"composition.n_domains = {c.n_domains} must be 6 or 12 in 3D (octahedron, icosahedron)")
 
 
+#: Below these Ca a fixed mesh holds a shape near its initial angle (grid pinning, measured on
+#: the 2D V3 analogue at ε = 0.1, docs/implicit.md "Grid pinning at low Ca"): the pinning
+#: number P of benchmarks/grid_pinning.py is 0.375/Ca on the band mesh at h = ε and 0.069/Ca on
+#: the uniform one, and the runs rotated freely only where P <= 2.
+PINNING_CA = {"band": 0.2, "uniform": 0.035}
+
+
+def advisories(cfg: Config) -> list[str]:
+    """Warnings for a valid config whose results are likely wrong for a known, measured reason
+    (logged at the start of a run; nothing is refused)."""
+    m, ph = cfg.mesh, cfg.physics
+    out = []
+    moving = ph.flow != "none" and not ph.fix_membrane
+    remeshed = m.adapt and m.remesh_every > 0
+    if moving and m.refine == "band" and ph.Ca < PINNING_CA["band"] and not remeshed:
+        out.append(
+            f"grid pinning: at physics.Ca = {ph.Ca:g} (< {PINNING_CA['band']:g}) a band mesh kept round one "
+            "membrane position holds the shape there (2D V3 analogue, homogeneous, Ca = 0.035: theta = 0.33 deg on "
+            "the fixed band mesh against 19.8 deg on a uniform one); use mesh.refine = \"uniform\" or re-mesh as "
+            "it moves (mesh.adapt = true, mesh.remesh_every = 50; each re-mesh kicks the shape at low Ca) "
+            "(docs/implicit.md, \"Grid pinning at low Ca\")")
+    if moving and m.refine == "uniform" and ph.Ca < PINNING_CA["uniform"] and m.h_membrane >= cfg.interface.eps_phi:
+        out.append(
+            f"grid pinning: at physics.Ca = {ph.Ca:g} (< {PINNING_CA['uniform']:g}) a uniform mesh with "
+            f"h = {m.h_membrane:g} >= eps_phi holds the shape near its first angle (2D V3 analogue, homogeneous, "
+            "Ca = 0.01: theta = 1.86 deg against 19.8 deg at Ca = 0.035); refine to h <= eps_phi/2 "
+            "(docs/implicit.md, \"Grid pinning at low Ca\")")
+    return out
+
+
 def vesicle_extent(cfg: Config) -> tuple[float, ...]:
     """Half-extent of the (rotated) vesicle along each box axis."""
     v, dim = cfg.vesicle, cfg.mesh.dim

@@ -176,6 +176,8 @@ def run(cfg=None, out: str | Path | None = None, quiet: bool = False, overwrite:
                 "?" if avail is None else f"{avail / 1e9:.3g} GB", est["available_source"])
     if force and avail is not None and max(est["memory_bytes"], est["mesh_build_bytes"]) > avail:
         logger.warning("--force: building a mesh estimated above the available memory")
+    for note in _config.advisories(cfg):
+        logger.warning(note)
 
     from femvesicle.meshes.box import mesh_from_config
 

@@ -215,3 +215,22 @@ def test_union_key_number_or_choice():
         with pytest.raises(ConfigError, match=words):
             config._check_key("time.dt", f.metadata, bad)
     config._check_key("time.dt", f.metadata, "auto")
+
+
+def test_grid_pinning_advisory():
+    """Low Ca on a fixed band mesh, or a uniform one at h >= ε, warns (docs/implicit.md, "Grid
+    pinning at low Ca"); re-meshing as the membrane moves, h = ε/2, a higher Ca or a fixed
+    membrane do not."""
+    low = config.load("configs/v3_small.toml", ["physics.Ca=0.035", "mesh.adapt=false"])
+    notes = config.advisories(low)
+    assert len(notes) == 1 and "grid pinning" in notes[0] and "mesh.remesh_every" in notes[0]
+    assert config.advisories(low.replace(mesh={"adapt": True, "remesh_every": 50})) == []
+    assert len(config.advisories(low.replace(mesh={"adapt": True, "remesh_every": 0}))) == 1
+    assert config.advisories(low.replace(physics={"Ca": config.PINNING_CA["band"]})) == []
+    assert config.advisories(low.replace(physics={"fix_membrane": True, "flow": "none"})) == []
+    eps = low.interface.eps_phi
+    uni = low.replace(mesh={"refine": "uniform", "h_membrane": eps, "h_bulk": eps})
+    assert config.advisories(uni) == []  # Ca = 0.035 ran free on the uniform h = ε mesh
+    assert len(config.advisories(uni.replace(physics={"Ca": 0.01}))) == 1
+    assert config.advisories(uni.replace(physics={"Ca": 0.01}, mesh={"h_membrane": eps / 2})) == []
+    assert config.advisories(config.load()) == []  # the default run (Ca = 36)

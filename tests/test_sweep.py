@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
+from femvesicle import config
 from femvesicle import sweep as sw
 
 ROOT = Path(__file__).parents[1]
@@ -271,6 +272,11 @@ def test_example_sweep_files_load():
         cas = sorted({p.cfg.physics.Ca for p in low.points})
         assert cas[0] < 0.027 and cas[-1] > 0.043 and sum(0.027 <= ca <= 0.043 for ca in cas) >= 1
         assert len(low.points) >= 20
+        # on the uniform mesh: the fixed band mesh held the shape near its first angle below
+        # Ca ~ 0.2 (docs/implicit.md, "Grid pinning at low Ca"); the uniform h = ε one still
+        # does below Ca = 0.035, and those points say so
+        assert all(p.cfg.mesh.refine == "uniform" for p in low.points)
+        assert all(bool(config.advisories(p.cfg)) == (p.cfg.physics.Ca < 0.035) for p in low.points)
         for name, eps in (("v2_2d", 0.1), ("v2_2d_eps005", 0.05)):
             v2 = sw.load_sweep(ROOT / "configs" / "sweeps" / f"{name}.toml")
             # section 3.2's three vesicles (MODEL.md V2): (d2, a_ld, Cn), at Ca = 36
