@@ -484,19 +484,26 @@ def advisories(cfg: Config) -> list[str]:
     out = []
     moving = ph.flow != "none" and not ph.fix_membrane
     remeshed = m.adapt and m.remesh_every > 0
-    if moving and m.refine == "band" and ph.Ca < PINNING_CA["band"] and not remeshed:
+    where = "(docs/implicit.md, \"Grid pinning at low Ca\")"
+    if not moving or remeshed:
+        return out
+    if m.dim == 3 and ph.Ca < PINNING_CA["band"]:
+        out.append(
+            f"grid pinning: at physics.Ca = {ph.Ca:g} (< {PINNING_CA['band']:g}) a fixed unstructured mesh holds the "
+            "shape near its first angle (2D V3 analogue: theta = 0.33 deg on the band mesh against 19.8 deg on a "
+            "lattice); no fixed 3D mesh here is known to be free of it (benchmarks/grid_pinning.py: P = 9.6/Ca on "
+            f"v3_small's mesh, free runs had P <= 2): check this mesh with benchmarks/grid_pinning.py {where}")
+    elif m.refine == "band" and ph.Ca < PINNING_CA["band"]:
         out.append(
             f"grid pinning: at physics.Ca = {ph.Ca:g} (< {PINNING_CA['band']:g}) a band mesh kept round one "
             "membrane position holds the shape there (2D V3 analogue, homogeneous, Ca = 0.035: theta = 0.33 deg on "
             "the fixed band mesh against 19.8 deg on a uniform one); use mesh.refine = \"uniform\" or re-mesh as "
-            "it moves (mesh.adapt = true, mesh.remesh_every = 50; each re-mesh kicks the shape at low Ca) "
-            "(docs/implicit.md, \"Grid pinning at low Ca\")")
-    if moving and m.refine == "uniform" and ph.Ca < PINNING_CA["uniform"] and m.h_membrane >= cfg.interface.eps_phi:
+            f"it moves (mesh.adapt = true, mesh.remesh_every = 50; each re-mesh kicks the shape at low Ca) {where}")
+    elif m.refine == "uniform" and ph.Ca < PINNING_CA["uniform"] and m.h_membrane >= cfg.interface.eps_phi:
         out.append(
             f"grid pinning: at physics.Ca = {ph.Ca:g} (< {PINNING_CA['uniform']:g}) a uniform mesh with "
             f"h = {m.h_membrane:g} >= eps_phi holds the shape near its first angle (2D V3 analogue, homogeneous, "
-            "Ca = 0.01: theta = 1.86 deg against 19.8 deg at Ca = 0.035); refine to h <= eps_phi/2 "
-            "(docs/implicit.md, \"Grid pinning at low Ca\")")
+            f"Ca = 0.01: theta = 1.86 deg against 19.8 deg at Ca = 0.035); refine to h <= eps_phi/2 {where}")
     return out
 
 

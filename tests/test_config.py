@@ -221,7 +221,13 @@ def test_grid_pinning_advisory():
     """Low Ca on a fixed band mesh, or a uniform one at h >= ε, warns (docs/implicit.md, "Grid
     pinning at low Ca"); re-meshing as the membrane moves, h = ε/2, a higher Ca or a fixed
     membrane do not."""
-    low = config.load("configs/v3_small.toml", ["physics.Ca=0.035", "mesh.adapt=false"])
+    low3 = config.load("configs/v3_small.toml", ["physics.Ca=0.035", "mesh.adapt=false"])
+    notes = config.advisories(low3)  # 3D: no fixed mesh known to be free of it
+    assert len(notes) == 1 and "no fixed 3D mesh" in notes[0] and "grid_pinning.py" in notes[0]
+    assert len(config.advisories(low3.replace(mesh={"refine": "uniform"}))) == 1
+    low = config.load("configs/v3_small.toml", ["physics.Ca=0.035", "mesh.adapt=false", "mesh.dim=2",
+                                                 "mesh.half_lengths=[2.0, 2.0]", "vesicle.axes=[1.0, 0.565]",
+                                                 "vesicle.shape=\"ellipse\""])
     notes = config.advisories(low)
     assert len(notes) == 1 and "grid pinning" in notes[0] and "mesh.remesh_every" in notes[0]
     assert config.advisories(low.replace(mesh={"adapt": True, "remesh_every": 50})) == []
